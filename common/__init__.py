@@ -1,0 +1,1 @@
+"""Shared pieces of telerehab: plant, config, wire protocol, engine and the command line."""
