@@ -1,1 +1,1 @@
-"""Network impairment: a pure, seeded channel model with tc netem's vocabulary, and the relay process."""
+"""Network impairment: a pure seeded channel model in tc netem's vocabulary, and the relay."""

@@ -1,1 +1,1 @@
-"""The patient's slave site: impedance reference model, adaptive impedance control, patient models."""
+"""The patient's slave site: impedance reference, adaptive impedance control, patients."""

@@ -1,0 +1,114 @@
+"""In-process engine: master → channel → slave → channel → master, tick by tick, in one process.
+
+Per tick k at t_k = k·dt (integer nanoseconds for every channel time):
+    1. each site sends its state at t_k (`outgoing`) into its direction's channel;
+    2. each channel delivers what is due by t_k (`pop_due`) to the other site (`receive`);
+    3. each site computes its control law and integrates to t_(k+1) (`step`).
+The Zenoh runtime in lockstep performs exactly these calls in this order, with the same
+channel model and seeds, so its traces are bit-identical to this engine's.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from common.config import Config
+from common.metrics import compute_metrics, link_metrics
+from common.plant import Arm
+from master_site.core import MasterCore
+from master_site.trajectory import Trajectory, make_trajectory
+from netem.pair import ChannelPair
+from netem.spec import parse_netem
+from slave_site.core import SlaveCore
+
+
+def load_trajectory(cfg: Config) -> Trajectory:
+    """The configured trajectory; reads the CSV file when the config names one."""
+    csv_text = ""
+    if cfg.trajectory.kind == "csv":
+        csv_text = Path(cfg.trajectory.csv_path).read_text(encoding="utf-8")
+    return make_trajectory(cfg.trajectory, Arm.from_config(cfg.arm), cfg.arm.elbow, csv_text)
+
+
+def read_text_file(path: str) -> str:
+    """File reader handed to the netem parser for `trace FILE` replays."""
+    return Path(path).read_text(encoding="utf-8")
+
+
+def make_channels(cfg: Config) -> ChannelPair:
+    """Both directions' channels of a config, seeded from run.seed."""
+    return ChannelPair(
+        parse_netem(cfg.network.m2s, read_file=read_text_file),
+        parse_netem(cfg.network.s2m, read_file=read_text_file),
+        cfg.run.seed,
+    )
+
+
+@dataclass
+class RunResult:
+    """The two sites and the link after a run, and how long it took."""
+
+    cfg: Config
+    master: MasterCore
+    slave: SlaveCore
+    channels: ChannelPair
+    wall_s: float
+
+    def network_metrics(self) -> dict[str, Any]:
+        """network.m2s and network.s2m of the results contract."""
+        stats = self.channels.stats()
+        return {
+            "m2s": link_metrics(
+                self.master.sent,
+                self.slave.inbox.counters(),
+                self.slave.inbox.latency_ms,
+                stats["m2s"],
+            ),
+            "s2m": link_metrics(
+                self.slave.sent,
+                self.master.inbox.counters(),
+                self.master.inbox.latency_ms,
+                stats["s2m"],
+            ),
+        }
+
+    def metrics(self, run_info: dict[str, Any] | None = None) -> dict[str, Any]:
+        """The whole metrics.json document of this run."""
+        timing = {
+            "wall_s": self.wall_s,
+            "real_time_factor": self.cfg.run.duration_s / self.wall_s if self.wall_s else None,
+            "deadline_miss_rate": None,
+        }
+        return compute_metrics(
+            self.cfg,
+            self.master.trace.columns_dict(),
+            self.slave.trace.columns_dict(),
+            self.network_metrics(),
+            timing,
+            {"transport": "inproc", "clock": "virtual", **(run_info or {})},
+        )
+
+
+def run_inproc(cfg: Config, trajectory: Trajectory | None = None) -> RunResult:
+    """Run master, channels and slave for cfg.run.duration_s of virtual time."""
+    trajectory = trajectory if trajectory is not None else load_trajectory(cfg)
+    master = MasterCore(cfg, trajectory)
+    slave = SlaveCore(cfg, trajectory)
+    channels = make_channels(cfg)
+    push, pop_due = channels.push, channels.pop_due
+    dt_ns = cfg.run.dt_ns
+    start = time.perf_counter()
+    for k in range(cfg.run.n_ticks):
+        now = k * dt_ns
+        push("m2s", master.outgoing(now), None, now)
+        push("s2m", slave.outgoing(now), None, now)
+        for payload, attachment in pop_due("m2s", now):
+            slave.receive(payload, now, attachment)
+        for payload, attachment in pop_due("s2m", now):
+            master.receive(payload, now, attachment)
+        master.step()
+        slave.step()
+    return RunResult(cfg, master, slave, channels, time.perf_counter() - start)

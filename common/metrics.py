@@ -1,0 +1,196 @@
+"""The results contract (SPEC §7): metrics.json computed from the two sites' traces."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common.config import Config, config_to_dict
+
+Columns = dict[str, np.ndarray]
+
+
+def _rms(x: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.square(x)))) if x.size else math.nan
+
+
+def _maxabs(x: np.ndarray) -> float:
+    return float(np.max(np.abs(x))) if x.size else math.nan
+
+
+def _pair(f, a: np.ndarray, b: np.ndarray) -> list[float]:
+    return [f(a), f(b)]
+
+
+def percentiles_ms(samples: Any) -> dict[str, float | None]:
+    """p50 and p99 (and mean, max) of latency samples in ms; None when there are none."""
+    arr = np.asarray(samples, dtype=np.float64)
+    if arr.size == 0:
+        return {"p50": None, "p99": None, "mean": None, "max": None}
+    p50, p99 = np.percentile(arr, [50, 99])
+    return {
+        "p50": float(p50),
+        "p99": float(p99),
+        "mean": float(arr.mean()),
+        "max": float(arr.max()),
+    }
+
+
+def master_metrics(m: Columns, duration_s: float) -> dict[str, Any]:
+    """Tracking, torque and RBF figures of the master trace."""
+    t = m["t_s"]
+    e1, e2 = m["q1_rad"] - m["qd1_rad"], m["q2_rad"] - m["qd2_rad"]
+    de1, de2 = m["dq1_radps"] - m["dqd1_radps"], m["dq2_radps"] - m["dqd2_radps"]
+    tail = t >= duration_s / 2.0
+    after5 = t >= 5.0
+    after1 = t >= 1.0
+    has5 = bool(after5.any())
+    return {
+        "tracking_rms_rad": _pair(_rms, e1, e2),
+        "tracking_rms_tail_rad": _pair(_rms, e1[tail], e2[tail]),
+        "max_abs_error_after_5s_rad": _pair(_maxabs, e1[after5], e2[after5]) if has5 else None,
+        "speed_error_rms_tail_radps": _pair(_rms, de1[tail], de2[tail]),
+        "peak_torque_Nm": _pair(_maxabs, m["tau1_Nm"], m["tau2_Nm"]),
+        "peak_torque_after_1s_Nm": (
+            _pair(_maxabs, m["tau1_Nm"][after1], m["tau2_Nm"][after1]) if after1.any() else None
+        ),
+        "rbf_estimate_rms_error_tail_Nm": _pair(
+            _rms,
+            (m["What_sigma1_Nm"] - m["Delta1_Nm"] - m["d1_Nm"])[tail],
+            (m["What_sigma2_Nm"] - m["Delta2_Nm"] - m["d2_Nm"])[tail],
+        ),
+        "W_norm_final": float(m["W_norm"][-1]) if t.size else None,
+        "finite": bool(np.all(np.isfinite(m["q1_rad"])) and np.all(np.isfinite(m["q2_rad"]))),
+    }
+
+
+def slave_metrics(s: Columns, m: Columns, H_true: tuple[float, float]) -> dict[str, Any]:
+    """Impedance, estimate and contact-force figures; master-slave error against the master's
+    own trace at the same tick (so delay shows up as lag)."""
+    t = s["t_s"]
+    n = min(len(t), len(m["t_s"]))
+    at10 = int(np.searchsorted(t, 10.0)) if t.size and t[-1] >= 10.0 else None
+    H_hat = [s["Hhat_x_kg"], s["Hhat_y_kg"]]
+    fe_norm = np.hypot(s["fe_x_N"], s["fe_y_N"])
+    return {
+        "H_hat_final": [float(h[-1]) for h in H_hat] if t.size else None,
+        "H_true": list(H_true),
+        "H_hat_rel_error_at_10s": (
+            [abs(float(h[at10]) - ht) / ht for h, ht in zip(H_hat, H_true, strict=True)]
+            if at10 is not None
+            else None
+        ),
+        "peak_contact_force_N": _pair(_maxabs, s["fe_x_N"], s["fe_y_N"]),
+        "peak_contact_force_norm_N": _maxabs(fe_norm),
+        "master_slave_rms_m": _pair(
+            _rms, s["xs_x_m"][:n] - m["x_m"][:n], s["xs_y_m"][:n] - m["y_m"][:n]
+        ),
+        "impedance_tracking_rms_m": _pair(
+            _rms, s["xs_x_m"] - s["xref_x_m"], s["xs_y_m"] - s["xref_y_m"]
+        ),
+        "finite": bool(np.all(np.isfinite(s["xs_x_m"])) and np.all(np.isfinite(s["xs_y_m"]))),
+    }
+
+
+def link_metrics(
+    sent: int, receiver: dict[str, Any], latency_ms: Any, channel: dict[str, Any] | None
+) -> dict[str, Any]:
+    """One direction of the link: sent by the sender, delivered to (and rejected by) the
+    receiver, dropped and duplicated by the channel, latency at the receiver."""
+    out: dict[str, Any] = {
+        "sent": sent,
+        "delivered": receiver["arrived"],
+        "accepted": receiver["accepted"],
+        "dropped": None,
+        "latency_ms": percentiles_ms(latency_ms),
+        "rejected": receiver["rejected"],
+    }
+    if channel is not None:
+        out["dropped"] = channel.get("dropped")
+        for key in ("duplicated", "reordered", "corrupted", "in_flight"):
+            if key in channel:
+                out[key] = channel[key]
+    else:
+        out["dropped"] = max(0, sent - receiver["arrived"])
+    return out
+
+
+def compute_metrics(
+    cfg: Config,
+    master: Columns,
+    slave: Columns,
+    network: dict[str, Any],
+    timing: dict[str, Any],
+    run_info: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """The whole metrics.json document."""
+    return {
+        "schema": "telerehab.metrics/1",
+        "run": run_info or {},
+        "master": master_metrics(master, cfg.run.duration_s),
+        "slave": slave_metrics(slave, master, cfg.slave.H_true_kg),
+        "network": network,
+        "timing": timing,
+        "config": config_to_dict(cfg),
+    }
+
+
+def _json_safe(value: Any) -> Any:
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, np.generic):
+        return _json_safe(value.item())
+    return value
+
+
+def write_metrics(path: Path, metrics: dict[str, Any]) -> None:
+    """metrics.json, with NaN and inf as null (JSON has neither)."""
+    path.write_text(json.dumps(_json_safe(metrics), indent=2) + "\n", encoding="utf-8")
+
+
+def spec_checks(metrics: dict[str, Any]) -> list[tuple[str, str, bool]]:
+    """The SPEC §5 magnitudes as (what, measured, passed) rows, for the reproduce summary."""
+    rows: list[tuple[str, str, bool]] = []
+    m, s = metrics["master"], metrics["slave"]
+
+    def fmt(values: list[float] | None, spec: str = ".2e") -> str:
+        return "n/a" if values is None else ", ".join(format(v, spec) for v in values)
+
+    tail = m["tracking_rms_tail_rad"]
+    rows.append(("tracking RMS, t >= T/2, per joint < 1e-3 rad", fmt(tail), max(tail) < 1e-3))
+    after5 = m["max_abs_error_after_5s_rad"]
+    if after5 is not None:
+        rows.append(("max |e| after 5 s < 1e-2 rad", fmt(after5), max(after5) < 1e-2))
+    peak = m["peak_torque_Nm"]
+    rows.append(
+        ("initial torque spike: a few hundred N·m", fmt(peak, ".0f"), 100 <= max(peak) <= 1000)
+    )
+    later = m["peak_torque_after_1s_Nm"]
+    if later is not None:
+        rows.append(("torque after 1 s below about 100 N·m", fmt(later, ".0f"), max(later) < 120))
+    err10 = s["H_hat_rel_error_at_10s"]
+    if err10 is not None:
+        rows.append(
+            (
+                "Ĥ within 5 % of H at t = 10 s",
+                fmt([100 * e for e in err10], ".2f") + " %",
+                max(err10) < 0.05,
+            )
+        )
+    force = s["peak_contact_force_N"]
+    rows.append(("peak contact force: a few tens of N", fmt(force, ".1f"), 5 <= max(force) <= 100))
+    ablation = metrics.get("ablation", {}).get("rbf_off")
+    if ablation is not None:
+        ratio = ablation["tail_rms_ratio"]
+        rows.append(
+            ("RBF off: steady error >= 5x larger", fmt(ratio, ".1f") + " x", min(ratio) >= 5)
+        )
+    return rows

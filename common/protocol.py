@@ -1,0 +1,355 @@
+"""The wire protocol: key expressions, message records, msgpack encoding and validation.
+
+Everything that crosses Zenoh is defined here and documented in docs/PROTOCOL.md. A payload is
+one msgpack map with string keys; `v` is the schema version and `kind` names the record.
+Decoding validates every field before anything is used: a failure raises `ProtocolError`
+whose `reason` is a short code the receivers count per reason (never a crash).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from array import array
+from collections import Counter
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import msgpack
+
+from common.errors import ProtocolError
+
+SCHEMA_VERSION = 1
+# payloads larger than this are dropped unread [bytes]
+MAX_PAYLOAD_BYTES = 2048
+ROOT = "telerehab"
+ROLES = ("master", "slave", "netem")
+SAFETY_STATES = ("RUN", "DEGRADED", "HOLD", "STOPPED")
+
+_SESSION_RE = re.compile(r"^[A-Za-z0-9_\-.]{1,64}$")
+
+
+def check_session(name: str) -> str:
+    """A session name is one key-expression chunk: letters, digits, '_', '-', '.'."""
+    if not _SESSION_RE.match(name) or name in (".", ".."):
+        raise ValueError(
+            f"session name {name!r} must be 1-64 characters of letters, digits, '_', '-' or '.'"
+        )
+    return name
+
+
+class Keys:
+    """Every key expression of one session, all under telerehab/<session>/."""
+
+    __slots__ = ("base", "session")
+
+    def __init__(self, session: str) -> None:
+        self.session = check_session(session)
+        self.base = f"{ROOT}/{session}"
+
+    # master -> slave state, as sent by the master and as delivered by the relay
+    @property
+    def m2s_tx(self) -> str:
+        return f"{self.base}/m2s/tx"
+
+    @property
+    def m2s_rx(self) -> str:
+        return f"{self.base}/m2s/rx"
+
+    # slave -> master state
+    @property
+    def s2m_tx(self) -> str:
+        return f"{self.base}/s2m/tx"
+
+    @property
+    def s2m_rx(self) -> str:
+        return f"{self.base}/s2m/rx"
+
+    def inbound(self, role: str, direct: bool) -> str:
+        """The key a site receives its peer's state on: the sender's own key when direct,
+        the relay's output key otherwise."""
+        if role == "master":
+            return self.s2m_tx if direct else self.s2m_rx
+        return self.m2s_tx if direct else self.m2s_rx
+
+    def outbound(self, role: str) -> str:
+        """The key a site publishes its own state on."""
+        return self.m2s_tx if role == "master" else self.s2m_tx
+
+    def grant(self, role: str) -> str:
+        """Lockstep tick grants from the relay to one site."""
+        return f"{self.base}/clock/grant/{role}"
+
+    def alive(self, role: str) -> str:
+        """Liveliness token of a site (declared when it is ready)."""
+        return f"{self.base}/alive/{role}"
+
+    def status(self, role: str) -> str:
+        """Low-rate status of a site (safety state, counters), about 10 Hz."""
+        return f"{self.base}/status/{role}"
+
+    @property
+    def start(self) -> str:
+        """Realtime start announcement from the master."""
+        return f"{self.base}/control/start"
+
+    @property
+    def netem_config(self) -> str:
+        """Queryable of the relay: get = current settings, get with a payload = set them."""
+        return f"{self.base}/netem/config"
+
+    @property
+    def netem_stats(self) -> str:
+        """Queryable of the relay's live statistics."""
+        return f"{self.base}/netem/stats"
+
+    @property
+    def events(self) -> str:
+        """Human-readable events (reconfiguration, state changes) from any site."""
+        return f"{self.base}/events"
+
+
+# --- records -------------------------------------------------------------------------------
+
+Pair = tuple[float, float]
+
+
+class MasterState(NamedTuple):
+    """Master → slave, once per tick: the master's end-effector trajectory and joint state."""
+
+    seq: int  # per-sender counter, +1 per tick (the tick index)
+    boot: int  # sender start time [ns since the Unix epoch]; grows when a site restarts
+    t_sim_s: float  # simulation time of the sample [s]
+    t_send_ns: int  # sender's clock at send: wall [ns] in realtime, virtual [ns] in lockstep
+    q_rad: Pair  # joint angles
+    dq_radps: Pair  # joint velocities
+    qd_rad: Pair  # desired joint angles (display)
+    x_m: Pair  # end-effector position x_M
+    dx_mps: Pair  # end-effector velocity ẋ_M
+    ddx_mps2: Pair  # end-effector acceleration ẍ_M
+
+
+class SlaveState(NamedTuple):
+    """Slave → master, once per tick: the slave's state, contact force and estimate Ĥ."""
+
+    seq: int
+    boot: int
+    t_sim_s: float
+    t_send_ns: int
+    x_m: Pair  # end-effector position x_s
+    dx_mps: Pair  # end-effector velocity ẋ_s
+    x_ref_m: Pair  # impedance reference x_m
+    f_e_N: Pair  # contact force measured on the patient
+    H_hat_kg: Pair  # inertia estimate Ĥ
+    q_rad: Pair  # joint angles of the slave arm (closed-form IK)
+    safety: str  # one of SAFETY_STATES
+    master_seq: int  # seq of the master sample last applied, -1 before the first
+
+
+class Grant(NamedTuple):
+    """Lockstep: the relay allows a site to finish tick `tick`; `delivered` is the running
+    count of state messages the relay has forwarded to that site so far."""
+
+    tick: int
+    delivered: int
+
+
+# Per-field validators. Each returns the value in its record form or raises ProtocolError;
+# the fast path (well-formed input) is one type test and one chained comparison, which also
+# rejects NaN (every comparison with NaN is false); failures take the slow path that names
+# the precise reason.
+_INT_MAX = 2**63 - 1
+
+
+def _as_float(name: str, value: Any) -> float:
+    if type(value) is float:
+        return value
+    if type(value) is int:
+        return float(value)
+    raise ProtocolError("wrong_type", f"{name} must be a number, got {type(value).__name__}")
+
+
+def _bad_number(name: str, value: float, limit: float, low: float) -> ProtocolError:
+    if not math.isfinite(value):
+        return ProtocolError("not_finite", f"{name} = {value!r}")
+    return ProtocolError("out_of_range", f"{name} = {value!r} outside [{low:g}, {limit:g}]")
+
+
+def _pair(name: str, limit: float) -> Callable[[Any], Pair]:
+    """Two finite numbers, each of magnitude <= limit."""
+
+    def check(value: Any) -> Pair:
+        if type(value) is list and len(value) == 2:
+            a, b = value
+            if (
+                type(a) is float
+                and type(b) is float
+                and -limit <= a <= limit
+                and -limit <= b <= limit
+            ):
+                return a, b
+            a, b = _as_float(name, a), _as_float(name, b)
+            for x in (a, b):
+                if not -limit <= x <= limit:
+                    raise _bad_number(name, x, limit, -limit)
+            return a, b
+        raise ProtocolError("wrong_type", f"{name} must be a list of 2 numbers")
+
+    return check
+
+
+def _number(name: str, low: float, high: float) -> Callable[[Any], float]:
+    def check(value: Any) -> float:
+        if type(value) is not float:
+            value = _as_float(name, value)
+        if low <= value <= high:
+            return value
+        raise _bad_number(name, value, high, low)
+
+    return check
+
+
+def _integer(name: str, low: int) -> Callable[[Any], int]:
+    def check(value: Any) -> int:
+        if type(value) is int and low <= value <= _INT_MAX:
+            return value
+        if type(value) is not int:
+            raise ProtocolError(
+                "wrong_type", f"{name} must be an integer, got {type(value).__name__}"
+            )
+        raise ProtocolError("out_of_range", f"{name} = {value!r}")
+
+    return check
+
+
+def _choice(name: str, allowed: tuple[str, ...]) -> Callable[[Any], str]:
+    def check(value: Any) -> str:
+        if type(value) is str and value in allowed:
+            return value
+        raise ProtocolError("out_of_range", f"{name} must be one of {', '.join(allowed)}")
+
+    return check
+
+
+# magnitude limits: far beyond anything physical, tight enough to stop garbage
+_VALIDATORS: dict[str, Callable[[Any], Any]] = {
+    "seq": _integer("seq", 0),
+    "boot": _integer("boot", 0),
+    "t_send_ns": _integer("t_send_ns", 0),
+    "master_seq": _integer("master_seq", -1),
+    "tick": _integer("tick", 0),
+    "delivered": _integer("delivered", 0),
+    "t_sim_s": _number("t_sim_s", 0.0, 1e9),
+    "q_rad": _pair("q_rad", 1e3),
+    "dq_radps": _pair("dq_radps", 1e4),
+    "qd_rad": _pair("qd_rad", 1e3),
+    "x_m": _pair("x_m", 1e2),
+    "dx_mps": _pair("dx_mps", 1e3),
+    "ddx_mps2": _pair("ddx_mps2", 1e6),
+    "x_ref_m": _pair("x_ref_m", 1e2),
+    "f_e_N": _pair("f_e_N", 1e5),
+    "H_hat_kg": _pair("H_hat_kg", 1e6),
+    "safety": _choice("safety", SAFETY_STATES),
+}
+
+_RECORDS: dict[str, type] = {
+    "master_state": MasterState,
+    "slave_state": SlaveState,
+    "grant": Grant,
+}
+_KIND_OF: dict[type, str] = {v: k for k, v in _RECORDS.items()}
+_SCHEMAS = {
+    kind: tuple((name, _VALIDATORS[name]) for name in rec._fields) for kind, rec in _RECORDS.items()
+}
+
+_packer = msgpack.Packer(use_bin_type=True)
+
+
+def encode(msg: NamedTuple) -> bytes:
+    """One record as msgpack bytes."""
+    body: dict[str, Any] = {"v": SCHEMA_VERSION, "kind": _KIND_OF[type(msg)]}
+    body.update(zip(msg._fields, msg, strict=True))
+    return _packer.pack(body)
+
+
+def decode(payload: bytes | bytearray | memoryview, expect: type | None = None) -> Any:
+    """Validate and decode one payload; raise ProtocolError naming the failed check."""
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise ProtocolError("oversized", f"{len(payload)} bytes > {MAX_PAYLOAD_BYTES}")
+    try:
+        body = msgpack.unpackb(payload, raw=False, strict_map_key=True, use_list=True)
+    except (ValueError, msgpack.UnpackException, TypeError) as exc:
+        raise ProtocolError("undecodable", type(exc).__name__) from None
+    if type(body) is not dict:
+        raise ProtocolError("not_a_map", type(body).__name__)
+    version = body.get("v")
+    if version != SCHEMA_VERSION or type(version) is not int:
+        raise ProtocolError("bad_version", f"v = {version!r}, this build speaks {SCHEMA_VERSION}")
+    kind = body.get("kind")
+    record = _RECORDS.get(kind) if type(kind) is str else None
+    if record is None or (expect is not None and record is not expect):
+        want = _KIND_OF[expect] if expect is not None else "a known kind"
+        raise ProtocolError("wrong_kind", f"kind = {kind!r}, expected {want}")
+    try:
+        return record(*[check(body[name]) for name, check in _SCHEMAS[kind]])
+    except KeyError as exc:
+        raise ProtocolError("missing_field", str(exc.args[0])) from None
+
+
+# --- receiving -----------------------------------------------------------------------------
+
+
+class Inbox:
+    """Where a site's peer samples arrive: validate, de-duplicate, keep the newest.
+
+    Receivers treat the link as unreliable: the newest sample (highest (boot, seq)) wins; a
+    sample equal to the newest is a duplicate, an older one is stale (reordered or replayed).
+    Every payload offered is counted exactly once: accepted, or dropped under one reason.
+    """
+
+    __slots__ = ("_record", "_verify", "accepted", "arrived", "drops", "latency_ms", "latest")
+
+    def __init__(
+        self,
+        record: type,
+        verify: Callable[[bytes, bytes | None], None] | None = None,
+    ) -> None:
+        self._record = record
+        self._verify = verify
+        self.latest: Any = None
+        self.arrived = 0
+        self.accepted = 0
+        self.drops: Counter[str] = Counter()
+        # latency of accepted samples: receiver clock - t_send_ns [ms]
+        self.latency_ms = array("d")
+
+    def offer(self, payload: bytes, now_ns: int, attachment: bytes | None = None) -> bool:
+        """Take one payload; True when it became the newest sample."""
+        self.arrived += 1
+        try:
+            if self._verify is not None:
+                self._verify(payload, attachment)
+            msg = decode(payload, self._record)
+        except ProtocolError as exc:
+            self.drops[exc.reason] += 1
+            return False
+        latest = self.latest
+        if latest is not None:
+            if msg.boot == latest.boot:
+                if msg.seq == latest.seq:
+                    self.drops["duplicate"] += 1
+                    return False
+                if msg.seq < latest.seq:
+                    self.drops["stale"] += 1
+                    return False
+            elif msg.boot < latest.boot:
+                self.drops["stale"] += 1
+                return False
+        self.latest = msg
+        self.accepted += 1
+        self.latency_ms.append((now_ns - msg.t_send_ns) * 1e-6)
+        return True
+
+    def counters(self) -> dict[str, Any]:
+        """arrived, accepted and the drops by reason, for metrics.json."""
+        return {"arrived": self.arrived, "accepted": self.accepted, "rejected": dict(self.drops)}

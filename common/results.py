@@ -1,0 +1,57 @@
+"""Writing a run's output folder: metrics.json, traces.parquet, figures; and reading it back."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from common.metrics import write_metrics
+from common.traces import merge_site_tables
+
+log = logging.getLogger(__name__)
+
+METRICS_FILE = "metrics.json"
+TRACES_FILE = "traces.parquet"
+FIGURES_DIR = "figures"
+
+
+def write_outputs(
+    out_dir: Path,
+    metrics: dict[str, Any],
+    master: pa.Table,
+    slave: pa.Table,
+    *,
+    figures: bool = True,
+) -> dict[str, Any]:
+    """Write metrics.json, the merged traces.parquet and (optionally) Figures 3-11."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    table = merge_site_tables(master, slave)
+    pq.write_table(table, out_dir / TRACES_FILE, compression="zstd")
+    written: dict[str, Any] = {"traces": str(out_dir / TRACES_FILE)}
+    if figures:
+        from common.figures import make_figures  # matplotlib is slow to import: only when asked
+
+        paths = make_figures(
+            table,
+            out_dir / FIGURES_DIR,
+            H_true=tuple(metrics["slave"]["H_true"]),
+        )
+        written["figures"] = [str(p) for p in paths]
+    metrics.setdefault("files", {}).update(
+        {
+            k: ([Path(p).name for p in v] if isinstance(v, list) else Path(v).name)
+            for k, v in written.items()
+        }
+    )
+    write_metrics(out_dir / METRICS_FILE, metrics)
+    return written
+
+
+def read_metrics(out_dir: Path) -> dict[str, Any]:
+    """metrics.json of a finished run."""
+    return json.loads((out_dir / METRICS_FILE).read_text(encoding="utf-8"))

@@ -1,0 +1,72 @@
+"""Sampled traces: rows appended per tick, taken out in chunks as Arrow tables for Parquet."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import pyarrow as pa
+
+
+class TraceBuffer:
+    """Rows of floats with named columns; appending a tuple is the only per-tick cost."""
+
+    __slots__ = ("_flushed", "_rows", "columns")
+
+    def __init__(self, columns: Sequence[str]) -> None:
+        self.columns = tuple(columns)
+        self._rows: list[tuple[float, ...]] = []
+        self._flushed = 0
+
+    def append(self, row: tuple[float, ...]) -> None:
+        self._rows.append(row)
+
+    def __len__(self) -> int:
+        return len(self._rows)
+
+    def array(self) -> np.ndarray:
+        """All rows as an (n, columns) float64 array."""
+        if not self._rows:
+            return np.empty((0, len(self.columns)))
+        return np.asarray(self._rows, dtype=np.float64)
+
+    def columns_dict(self) -> dict[str, np.ndarray]:
+        """All rows as one array per column."""
+        data = self.array()
+        return {name: data[:, i] for i, name in enumerate(self.columns)}
+
+    def table(self, prefix: str = "") -> pa.Table:
+        """All rows as an Arrow table, column names prefixed with `prefix`."""
+        return rows_to_table(self._rows, self.columns, prefix)
+
+    def take_new(self) -> list[tuple[float, ...]]:
+        """Rows appended since the last call (for incremental writing)."""
+        new = self._rows[self._flushed :]
+        self._flushed = len(self._rows)
+        return new
+
+
+def rows_to_table(
+    rows: Sequence[tuple[float, ...]], columns: Sequence[str], prefix: str = ""
+) -> pa.Table:
+    """Rows of floats as an Arrow table of float64 columns."""
+    data = np.asarray(rows, dtype=np.float64).reshape(len(rows), len(columns))
+    return pa.table({prefix + name: data[:, i] for i, name in enumerate(columns)})
+
+
+def merge_site_tables(master: pa.Table, slave: pa.Table) -> pa.Table:
+    """One wide table: shared tick time `t_s`, then master.* and slave.* columns by tick.
+
+    Both sites record one row per tick from tick 0, so rows align by position; a site that
+    stopped early (killed) leaves the other's extra rows unmatched and they are cut.
+    """
+    n = min(master.num_rows, slave.num_rows)
+    master, slave = master.slice(0, n), slave.slice(0, n)
+    cols = {"t_s": master.column("t_s")}
+    for name in master.column_names:
+        if name != "t_s":
+            cols[f"master.{name}"] = master.column(name)
+    for name in slave.column_names:
+        if name != "t_s":
+            cols[f"slave.{name}"] = slave.column(name)
+    return pa.table(cols)

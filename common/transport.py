@@ -1,0 +1,126 @@
+"""Zenoh plumbing shared by the three processes: session config, readiness, peer discovery.
+
+Zenoh always runs embedded. The relay opens its session in router mode, so master and slave
+(peers) can reach each other and it through it; with `--direct` the slave listens and the
+master connects, peer to peer. Endpoints are always explicit and multicast scouting is off
+unless asked for, so tests and deployments never discover strangers by accident.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import zenoh
+
+from common.errors import TransportError
+
+log = logging.getLogger(__name__)
+
+READY_PREFIX = "telerehab-ready"
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ZenohOptions:
+    """How a process joins the Zenoh network."""
+
+    # "peer" for the sites, "router" for the relay (it routes between the sites)
+    mode: str = "peer"
+    # endpoints to listen on, e.g. "tcp/127.0.0.1:7447"
+    listen: tuple[str, ...] = ()
+    # endpoints to connect to
+    connect: tuple[str, ...] = ()
+    # Zenoh's low-latency unicast transport (every process of a session must agree)
+    low_latency: bool = True
+    # multicast scouting (off: explicit endpoints only)
+    multicast_scouting: bool = False
+    # extra config entries (path -> JSON5 value), e.g. from common.security for TLS
+    extra: tuple[tuple[str, str], ...] = ()
+    # Zenoh config file applied before everything above (deployment: TLS, ACL, …)
+    config_file: str | None = None
+
+
+def zenoh_config(opts: ZenohOptions) -> zenoh.Config:
+    """A zenoh.Config for these options."""
+    conf = zenoh.Config.from_file(opts.config_file) if opts.config_file else zenoh.Config()
+    try:
+        conf.insert_json5("mode", json.dumps(opts.mode))
+        conf.insert_json5("listen/endpoints", json.dumps(list(opts.listen)))
+        conf.insert_json5("connect/endpoints", json.dumps(list(opts.connect)))
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(opts.multicast_scouting))
+        if opts.low_latency:
+            conf.insert_json5("transport/unicast/lowlatency", "true")
+            conf.insert_json5("transport/unicast/qos/enabled", "false")
+        for path, value in opts.extra:
+            conf.insert_json5(path, value)
+    except zenoh.ZError as exc:
+        raise TransportError(f"bad Zenoh configuration: {exc}") from exc
+    return conf
+
+
+def open_session(opts: ZenohOptions) -> zenoh.Session:
+    """Open a session; a bad endpoint or a port already in use is a clear TransportError."""
+    try:
+        return zenoh.open(zenoh_config(opts))
+    except zenoh.ZError as exc:
+        raise TransportError(
+            f"cannot open a Zenoh session (listen {list(opts.listen)}, connect "
+            f"{list(opts.connect)}): {exc}"
+        ) from exc
+
+
+def wait_matching(publishers: Iterable[Any], timeout_s: float, what: str) -> None:
+    """Block until every publisher has a matching remote subscriber (Zenoh drops puts made
+    before that silently), or raise TransportError after timeout_s."""
+    pubs = list(publishers)
+    deadline = time.monotonic() + timeout_s
+    while not all(p.matching_status.matching for p in pubs):
+        if time.monotonic() > deadline:
+            missing = [str(p.key_expr) for p in pubs if not p.matching_status.matching]
+            raise TransportError(f"{what}: nobody subscribed to {missing} within {timeout_s:g} s")
+        time.sleep(0.005)
+
+
+class PeerWatch:
+    """Liveliness of the other processes of a session: which tokens are alive now."""
+
+    def __init__(self, session: zenoh.Session, key_expr: str) -> None:
+        self._alive: set[str] = set()
+        self._sub = session.liveliness().declare_subscriber(key_expr, self._on_sample, history=True)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        if sample.kind == zenoh.SampleKind.PUT:
+            self._alive.add(key)
+        else:
+            self._alive.discard(key)
+
+    def alive(self, key: str) -> bool:
+        return key in self._alive
+
+    def wait(self, keys: Sequence[str], timeout_s: float, what: str) -> None:
+        """Block until every key's token is alive, or raise TransportError."""
+        deadline = time.monotonic() + timeout_s
+        while not all(k in self._alive for k in keys):
+            if time.monotonic() > deadline:
+                missing = [k for k in keys if k not in self._alive]
+                raise TransportError(
+                    f"{what}: no sign of {missing} within {timeout_s:g} s "
+                    "(is it running, and are the endpoints right?)"
+                )
+            time.sleep(0.005)
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+def ready_line(role: str, session: str, **fields: Any) -> str:
+    """The one line a process prints when it is ready; launchers and tests wait for it."""
+    extra = " ".join(
+        f"{k}={json.dumps(v) if not isinstance(v, str) else v}" for k, v in fields.items()
+    )
+    return f"{READY_PREFIX} role={role} session={session} {extra}".rstrip()

@@ -1,0 +1,118 @@
+"""The master site's pure core: trajectory, HJI-RBF controller and simulated arm, tick by tick.
+
+A tick k (t_k = k·dt) is: `outgoing()` — the state at t_k as a message; `receive()` — the
+slave samples delivered by t_k; `step()` — control law on the state at t_k, torque held, RK4
+to t_(k+1). The in-process engine and the Zenoh site both drive exactly these calls in this
+order, which is what makes a lockstep run bit-identical to an in-process one.
+"""
+
+from __future__ import annotations
+
+import math
+
+from common.config import Config
+from common.plant import Arm, State
+from common.protocol import Inbox, MasterState, SlaveState, encode
+from common.traces import TraceBuffer
+from master_site.controller import HjiRbfController
+from master_site.trajectory import Trajectory
+
+MASTER_COLUMNS = (
+    "t_s",
+    "q1_rad", "q2_rad", "dq1_radps", "dq2_radps",
+    "qd1_rad", "qd2_rad", "dqd1_radps", "dqd2_radps",
+    "tau1_Nm", "tau2_Nm", "u1_Nm", "u2_Nm", "What_sigma1_Nm", "What_sigma2_Nm", "W_norm",
+    "Delta1_Nm", "Delta2_Nm", "d1_Nm", "d2_Nm",
+    "x_m", "y_m", "dx_mps", "dy_mps", "ddx_mps2", "ddy_mps2",
+    "fb_fe_x_N", "fb_fe_y_N", "fb_age_ms", "fb_seq",
+)  # fmt: skip
+
+
+def start_state(cfg: Config, trajectory: Trajectory) -> State:
+    """The master arm's initial (q1, q2, q̇1, q̇2): the config's, or on the trajectory."""
+    if cfg.arm.start_on_trajectory:
+        qd1, qd2, dqd1, dqd2, _, _ = trajectory.sample(0.0)
+        return qd1, qd2, dqd1, dqd2
+    (q1, q2), (w1, w2) = cfg.arm.q0_rad, cfg.arm.dq0_radps
+    return q1, q2, w1, w2
+
+
+class MasterCore:
+    """Master site state and the three calls of a tick."""
+
+    def __init__(self, cfg: Config, trajectory: Trajectory, boot_ns: int = 0) -> None:
+        self.cfg = cfg
+        self.arm = Arm.from_config(cfg.arm, cfg.disturbance)
+        self.controller = HjiRbfController(cfg.master, self.arm)
+        self.trajectory = trajectory
+        self.dt = cfg.run.dt_s
+        self.boot_ns = boot_ns
+        self.k = 0
+        self.state: State = start_state(cfg, trajectory)
+        self.inbox = Inbox(SlaveState)
+        self.trace = TraceBuffer(MASTER_COLUMNS)
+        self.sent = 0
+        self._desired_acc = cfg.master.xddot_source == "desired"
+        self._prev_dx: tuple[float, float] | None = None
+        self._qd = trajectory.sample(0.0)
+        self._ee = self._end_effector()
+
+    @property
+    def t(self) -> float:
+        """Simulation time of the current tick [s]."""
+        return self.k * self.dt
+
+    def _end_effector(self) -> tuple[float, float, float, float, float, float]:
+        """x_M, ẋ_M and ẍ_M at the current tick; ẍ never from the sampled q̈ (SPEC §4)."""
+        q1, q2, w1, w2 = self.state
+        if self._desired_acc:
+            return self.arm.ee_kinematics(q1, q2, w1, w2, self._qd[4], self._qd[5])
+        x, y, dx, dy, _, _ = self.arm.ee_kinematics(q1, q2, w1, w2, 0.0, 0.0)
+        if self._prev_dx is None:
+            ddx = ddy = 0.0
+        else:
+            ddx = (dx - self._prev_dx[0]) / self.dt
+            ddy = (dy - self._prev_dx[1]) / self.dt
+        return x, y, dx, dy, ddx, ddy
+
+    def outgoing(self, send_ns: int) -> bytes:
+        """The state at t_k as a master_state payload."""
+        q1, q2, w1, w2 = self.state
+        x, y, dx, dy, ddx, ddy = self._ee
+        self.sent += 1
+        return encode(
+            MasterState(
+                self.k, self.boot_ns, self.t, send_ns,
+                (q1, q2), (w1, w2), (self._qd[0], self._qd[1]),
+                (x, y), (dx, dy), (ddx, ddy),
+            )
+        )  # fmt: skip
+
+    def receive(self, payload: bytes, now_ns: int, attachment: bytes | None = None) -> None:
+        """Offer one delivered slave payload to the inbox."""
+        self.inbox.offer(payload, now_ns, attachment)
+
+    def step(self) -> None:
+        """Control law at t_k, one RK4 step to t_(k+1), one trace row."""
+        q = self.state
+        qd = self._qd
+        t, dt = self.t, self.dt
+        out = self.controller.update(q, qd, dt)
+        Delta1, Delta2, d1, d2 = self.arm.uncertainty(*q)
+        x, y, dx, dy, ddx, ddy = self._ee
+        fb = self.inbox.latest
+        if fb is None:
+            fb_row = (math.nan, math.nan, math.nan, -1.0)
+        else:
+            fb_row = (fb.f_e_N[0], fb.f_e_N[1], (t - fb.t_sim_s) * 1e3, float(fb.seq))
+        self.trace.append(
+            (
+                t, q[0], q[1], q[2], q[3], qd[0], qd[1], qd[2], qd[3],
+                *out, Delta1, Delta2, d1, d2, x, y, dx, dy, ddx, ddy, *fb_row,
+            )
+        )  # fmt: skip
+        self.state = self.arm.step(q, out.tau1, out.tau2, dt)
+        self.k += 1
+        self._prev_dx = (dx, dy)
+        self._qd = self.trajectory.sample(self.k * dt)
+        self._ee = self._end_effector()

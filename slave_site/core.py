@@ -1,0 +1,115 @@
+"""The slave site's pure core: impedance reference, adaptive impedance law, arm and patient.
+
+Same tick shape as the master (`outgoing`, `receive`, `step`). The slave applies the newest
+master sample it holds: with a delayed link it follows x_M(t - T); before the first sample
+arrives it holds its start pose (which is the master's start pose, from the shared config).
+"""
+
+from __future__ import annotations
+
+import math
+
+from common.config import Config
+from common.plant import Arm
+from common.protocol import SAFETY_STATES, Inbox, MasterState, SlaveState, encode
+from common.traces import TraceBuffer
+from master_site.core import start_state
+from master_site.trajectory import Trajectory
+from slave_site.impedance import AdaptiveImpedance, lyapunov, step_end_effector
+from slave_site.patients import make_patient
+
+SLAVE_COLUMNS = (
+    "t_s",
+    "xs_x_m", "xs_y_m", "dxs_x_mps", "dxs_y_mps",
+    "xref_x_m", "xref_y_m", "dxref_x_mps", "dxref_y_mps",
+    "xM_x_m", "xM_y_m", "dxM_x_mps", "dxM_y_mps",
+    "fe_x_N", "fe_y_N", "Hhat_x_kg", "Hhat_y_kg", "U_x_N", "U_y_N",
+    "s_x", "s_y", "V",
+    "qs1_rad", "qs2_rad",
+    "master_seq", "master_age_ms", "safety",
+)  # fmt: skip
+
+
+class SlaveCore:
+    """Slave site state and the three calls of a tick."""
+
+    def __init__(self, cfg: Config, trajectory: Trajectory, boot_ns: int = 0) -> None:
+        self.cfg = cfg
+        self.dt = cfg.run.dt_s
+        self.boot_ns = boot_ns
+        self.arm = Arm.from_config(cfg.arm)
+        q1, q2, w1, w2 = start_state(cfg, trajectory)
+        x, y, dx, dy, _, _ = self.arm.ee_kinematics(q1, q2, w1, w2, 0.0, 0.0)
+        # end-effector state (x, y, ẋ, ẏ); it starts where the master starts
+        self.state = (x, y, dx, dy)
+        self._hold = (x, y, dx, dy, 0.0, 0.0)
+        self.patient = make_patient(cfg.patient, (x, y))
+        self.impedance = AdaptiveImpedance(cfg.slave, self.dt)
+        self.H_true = cfg.slave.H_true_kg
+        self.inbox = Inbox(MasterState)
+        self.trace = TraceBuffer(SLAVE_COLUMNS)
+        self.safety = "RUN"
+        self.k = 0
+        self.sent = 0
+        self._elbow = float(cfg.arm.elbow)
+        self._fe = self.patient.force(0.0, *self.state)
+        self._q = self.arm.ik(x, y, math.copysign(1.0, q2) if q2 else self._elbow)
+        self._x_ref = (x, y)
+
+    @property
+    def t(self) -> float:
+        """Simulation time of the current tick [s]."""
+        return self.k * self.dt
+
+    def outgoing(self, send_ns: int) -> bytes:
+        """The state at t_k as a slave_state payload."""
+        x, y, dx, dy = self.state
+        fb = self.inbox.latest
+        self.sent += 1
+        return encode(
+            SlaveState(
+                self.k, self.boot_ns, self.t, send_ns,
+                (x, y), (dx, dy), self._x_ref, self._fe,
+                (self.impedance.H_hat[0], self.impedance.H_hat[1]), self._q,
+                self.safety, -1 if fb is None else fb.seq,
+            )
+        )  # fmt: skip
+
+    def receive(self, payload: bytes, now_ns: int, attachment: bytes | None = None) -> None:
+        """Offer one delivered master payload to the inbox."""
+        self.inbox.offer(payload, now_ns, attachment)
+
+    def step(self) -> None:
+        """Impedance law at t_k on the newest master sample, RK4 to t_(k+1), one trace row."""
+        t, dt = self.t, self.dt
+        m = self.inbox.latest
+        if m is None:
+            xM, yM, dxM, dyM, ddxM, ddyM = self._hold
+            master_seq, age_ms = -1.0, math.nan
+        else:
+            (xM, yM), (dxM, dyM), (ddxM, ddyM) = m.x_m, m.dx_mps, m.ddx_mps2
+            master_seq, age_ms = float(m.seq), (t - m.t_sim_s) * 1e3
+            if m.q_rad[1]:
+                self._elbow = math.copysign(1.0, m.q_rad[1])
+        x, y, dx, dy = self.state
+        fx, fy = self._fe
+        imp = self.impedance
+        H_hat = (imp.H_hat[0], imp.H_hat[1])  # Ĥ at t_k, before this tick's update
+        ax = imp.axis(0, xM, dxM, ddxM, x, dx, fx, dt)
+        ay = imp.axis(1, yM, dyM, ddyM, y, dy, fy, dt)
+        V = lyapunov(self.H_true, H_hat, (ax.s, ay.s), self.cfg.slave.gamma_H)
+        self.trace.append(
+            (
+                t, x, y, dx, dy, ax.x_m, ay.x_m, ax.dx_m, ay.dx_m,
+                xM, yM, dxM, dyM, fx, fy, *H_hat, ax.U, ay.U,
+                ax.s, ay.s, V, self._q[0], self._q[1],
+                master_seq, age_ms, float(SAFETY_STATES.index(self.safety)),
+            )
+        )  # fmt: skip
+        self.state = step_end_effector(
+            self.state, (ax.U, ay.U), self.H_true, self.patient.force, t, dt
+        )
+        self.k += 1
+        self._x_ref = (ax.x_m, ay.x_m)
+        self._fe = self.patient.force(self.t, *self.state)
+        self._q = self.arm.ik(self.state[0], self.state[1], self._elbow)

@@ -1,0 +1,143 @@
+"""Adaptive impedance control of the slave end effector, per task-space axis (paper §3.3, SPEC §4).
+
+    reference model   δ̈ + λ1 δ̇ + λ2 δ = k_f f_e,   x_m = x_M + δ          (eq. 16-17)
+    tracking          x̃ = x_s - x_m,  v = ẍ_m - 2λ x̃̇ - λ² x̃,  s = x̃̇ + λ x̃    (eq. 18, 21)
+    control           U = Ĥ v - f_e                                       (eq. 18-19)
+    adaptation        Ĥ̇ = -γ_H v s                                        (after eq. 23)
+    plant             H ẍ_s = U + f_e, H unknown to the controller
+
+V = ½ H s² + (Ĥ - H)² / (2 γ_H) gives V̇ = -λ H s² ≤ 0 per axis.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+from common.config import SlaveConfig
+
+
+def zoh_matrices(
+    lambda1: float, lambda2: float, dt: float
+) -> tuple[tuple[float, ...], tuple[float, float]]:
+    """Exact zero-order-hold discretisation of δ̈ = -λ1 δ̇ - λ2 δ + u over dt.
+
+    Returns Φ = exp(A dt) as (φ11, φ12, φ21, φ22) and Γ = ∫₀^dt exp(A s) ds · [0, 1]ᵀ,
+    from the Taylor series of the exponential (‖A dt‖ is far below 1 at 1 kHz, so 30 terms
+    are exact to round-off).
+    """
+    a = ((0.0, 1.0), (-lambda2, -lambda1))
+    phi = [[1.0, 0.0], [0.0, 1.0]]
+    gam = [[dt, 0.0], [0.0, dt]]  # Σ A^k dt^(k+1) / (k+1)!
+    term = [[1.0, 0.0], [0.0, 1.0]]  # A^k dt^k / k!
+    for k in range(1, 30):
+        term = [
+            [(term[i][0] * a[0][j] + term[i][1] * a[1][j]) * dt / k for j in range(2)]
+            for i in range(2)
+        ]
+        for i in range(2):
+            for j in range(2):
+                phi[i][j] += term[i][j]
+                gam[i][j] += term[i][j] * dt / (k + 1)
+    return (phi[0][0], phi[0][1], phi[1][0], phi[1][1]), (gam[0][1], gam[1][1])
+
+
+class AxisOutput(NamedTuple):
+    """One axis of one controller tick."""
+
+    U: float  # control force [N]
+    x_m: float  # reference position [m]
+    dx_m: float  # reference velocity [m/s]
+    ddx_m: float  # reference acceleration [m/s²]
+    v: float  # v of eq. 18 [m/s²]
+    s: float  # tracking error function of eq. 21 [m/s]
+
+
+class AdaptiveImpedance:
+    """Reference model state δ, δ̇ and estimate Ĥ per axis; `update` is one 1 kHz tick."""
+
+    __slots__ = ("H_hat", "_cfg", "_gam_zoh", "_gamma", "_lam", "_phi", "ddelta", "delta")
+
+    def __init__(self, cfg: SlaveConfig, dt: float) -> None:
+        self._cfg = cfg
+        self._lam = cfg.lambda_
+        self._gamma = cfg.gamma_H
+        self._phi, self._gam_zoh = zoh_matrices(cfg.lambda1, cfg.lambda2, dt)
+        self.H_hat = list(cfg.H_hat0_kg)
+        self.delta = [0.0, 0.0]
+        self.ddelta = [0.0, 0.0]
+
+    def axis(
+        self,
+        i: int,
+        xM: float,
+        dxM: float,
+        ddxM: float,
+        xs: float,
+        dxs: float,
+        fe: float,
+        dt: float,
+    ) -> AxisOutput:
+        """Evaluate the law on axis i, then advance δ (exact ZOH in f_e) and Ĥ (Euler)."""
+        cfg = self._cfg
+        lam = self._lam
+        d, dd = self.delta[i], self.ddelta[i]
+        u_ref = cfg.k_f * fe
+        dddelta = -cfg.lambda1 * dd - cfg.lambda2 * d + u_ref
+        x_m, dx_m, ddx_m = xM + d, dxM + dd, ddxM + dddelta
+        e, de = xs - x_m, dxs - dx_m
+        v = ddx_m - 2.0 * lam * de - lam * lam * e
+        s = de + lam * e
+        H_hat = self.H_hat[i]
+        U = H_hat * v - fe
+        self.H_hat[i] = H_hat - dt * self._gamma * v * s
+        p11, p12, p21, p22 = self._phi
+        g1, g2 = self._gam_zoh
+        self.delta[i] = p11 * d + p12 * dd + g1 * u_ref
+        self.ddelta[i] = p21 * d + p22 * dd + g2 * u_ref
+        return AxisOutput(U, x_m, dx_m, ddx_m, v, s)
+
+
+def lyapunov(
+    H_true: tuple[float, float], H_hat: tuple[float, float], s: tuple[float, float], gamma_H: float
+) -> float:
+    """V = Σ ½ H s² + (Ĥ - H)² / (2 γ_H) over both axes [J-like units]."""
+    total = 0.0
+    for h, hh, si in zip(H_true, H_hat, s, strict=True):
+        total += 0.5 * h * si * si
+        if gamma_H > 0:
+            total += (hh - h) ** 2 / (2.0 * gamma_H)
+    return total
+
+
+def step_end_effector(
+    state: tuple[float, float, float, float],
+    U: tuple[float, float],
+    H: tuple[float, float],
+    patient_force,  # Callable[[float, float, float, float, float], tuple[float, float]]
+    t: float,
+    dt: float,
+) -> tuple[float, float, float, float]:
+    """RK4 step of H ẍ_s = U + f_e(t, x_s, ẋ_s) with U held over the tick."""
+    x, y, vx, vy = state
+    ux, uy = U
+    hx, hy = 1.0 / H[0], 1.0 / H[1]
+
+    def acc(tt: float, x_: float, y_: float, vx_: float, vy_: float) -> tuple[float, float]:
+        fx, fy = patient_force(tt, x_, y_, vx_, vy_)
+        return (ux + fx) * hx, (uy + fy) * hy
+
+    h = 0.5 * dt
+    a1x, a1y = acc(t, x, y, vx, vy)
+    x2, y2, vx2, vy2 = x + h * vx, y + h * vy, vx + h * a1x, vy + h * a1y
+    a2x, a2y = acc(t + h, x2, y2, vx2, vy2)
+    x3, y3, vx3, vy3 = x + h * vx2, y + h * vy2, vx + h * a2x, vy + h * a2y
+    a3x, a3y = acc(t + h, x3, y3, vx3, vy3)
+    x4, y4, vx4, vy4 = x + dt * vx3, y + dt * vy3, vx + dt * a3x, vy + dt * a3y
+    a4x, a4y = acc(t + dt, x4, y4, vx4, vy4)
+    k = dt / 6.0
+    return (
+        x + k * (vx + 2.0 * vx2 + 2.0 * vx3 + vx4),
+        y + k * (vy + 2.0 * vy2 + 2.0 * vy3 + vy4),
+        vx + k * (a1x + 2.0 * a2x + 2.0 * a3x + a4x),
+        vy + k * (a1y + 2.0 * a2y + 2.0 * a3y + a4y),
+    )
