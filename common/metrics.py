@@ -97,16 +97,20 @@ def slave_metrics(s: Columns, m: Columns, H_true: tuple[float, float]) -> dict[s
 
 
 def link_metrics(
-    sent: int, receiver: dict[str, Any], latency_ms: Any, channel: dict[str, Any] | None
+    sent: int,
+    receiver: dict[str, Any],
+    latency_ms: dict[str, float | None],
+    channel: dict[str, Any] | None,
 ) -> dict[str, Any]:
     """One direction of the link: sent by the sender, delivered to (and rejected by) the
-    receiver, dropped and duplicated by the channel, latency at the receiver."""
+    receiver, dropped and duplicated by the channel, latency (a `percentiles_ms` summary)
+    at the receiver."""
     out: dict[str, Any] = {
         "sent": sent,
         "delivered": receiver["arrived"],
         "accepted": receiver["accepted"],
         "dropped": None,
-        "latency_ms": percentiles_ms(latency_ms),
+        "latency_ms": latency_ms,
         "rejected": receiver["rejected"],
     }
     if channel is not None:

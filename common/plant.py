@@ -8,7 +8,7 @@ Every function is pure: the same arguments give the same result, with no clock o
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from common.config import ArmConfig, DisturbanceConfig
 
@@ -34,6 +34,26 @@ class Arm:
     # d = coulomb · sgn(q̇) (or sgn(q), the paper's literal form) [N·m]
     coulomb: float
     coulomb_of_position: bool
+    # constants of M, C and G, derived once from the fields above (see __post_init__)
+    _b: float = field(init=False, repr=False, compare=False)  # m2 r1 r2 [kg·m²]
+    _m22: float = field(init=False, repr=False, compare=False)  # m2 r2² [kg·m²]
+    _m11c: float = field(init=False, repr=False, compare=False)  # (m1+m2) r1² + m2 r2² [kg·m²]
+    _g1c: float = field(init=False, repr=False, compare=False)  # g0 (m1+m2) r1 [N·m]
+    _g2c: float = field(init=False, repr=False, compare=False)  # g0 m2 r2 [N·m]
+
+    def __post_init__(self) -> None:
+        # Products grouped as the formulas are written (left to right), so using them gives
+        # bit-for-bit the values the formulas give.
+        m1, m2, r1, r2, g0 = self.m1_kg, self.m2_kg, self.r1_m, self.r2_m, self.g0_mps2
+        m22 = m2 * r2 * r2
+        for name, value in (
+            ("_b", m2 * r1 * r2),
+            ("_m22", m22),
+            ("_m11c", (m1 + m2) * r1 * r1 + m22),
+            ("_g1c", g0 * (m1 + m2) * r1),
+            ("_g2c", g0 * m2 * r2),
+        ):
+            object.__setattr__(self, name, value)
 
     @classmethod
     def from_config(cls, arm: ArmConfig, disturbance: DisturbanceConfig | None = None) -> Arm:
@@ -52,22 +72,38 @@ class Arm:
 
     # -- dynamics (eq. 1 with the SPEC's corrections) --------------------------------------
 
+    def dynamics(
+        self, q1: float, q2: float, dq1: float, dq2: float
+    ) -> tuple[float, float, float, float, float, float, float, float, float]:
+        """M11, M12 (= M21), M22 [kg·m²], C11, C12, C21, C22 [kg·m²/s] and G1, G2 [N·m]
+        in one call, for the controller (each trigonometric function evaluated once)."""
+        b, m22 = self._b, self._m22
+        bc = b * math.cos(q2)
+        h = b * math.sin(q2)
+        g2 = self._g2c * math.cos(q1 + q2)
+        return (
+            self._m11c + 2.0 * bc,
+            m22 + bc,
+            m22,
+            -h * dq2,
+            -h * (dq1 + dq2),
+            h * dq1,
+            0.0,
+            self._g1c * math.cos(q1) + g2,
+            g2,
+        )
+
     def mass(self, q2: float) -> tuple[float, float, float]:
         """M11, M12 (= M21), M22 [kg·m²]."""
-        m2, r1, r2 = self.m2_kg, self.r1_m, self.r2_m
-        b = m2 * r1 * r2 * math.cos(q2)
-        c = m2 * r2 * r2
-        return (self.m1_kg + m2) * r1 * r1 + c + 2.0 * b, c + b, c
+        return self.dynamics(0.0, q2, 0.0, 0.0)[:3]
 
     def coriolis(self, q2: float, dq1: float, dq2: float) -> tuple[float, float, float, float]:
         """C11, C12, C21, C22 [kg·m²/s]; this C makes Ṁ - 2C skew-symmetric."""
-        h = self.m2_kg * self.r1_m * self.r2_m * math.sin(q2)
-        return -h * dq2, -h * (dq1 + dq2), h * dq1, 0.0
+        return self.dynamics(0.0, q2, dq1, dq2)[3:7]
 
     def gravity(self, q1: float, q2: float) -> tuple[float, float]:
         """G [N·m]."""
-        g12 = self.g0_mps2 * self.m2_kg * self.r2_m * math.cos(q1 + q2)
-        return self.g0_mps2 * (self.m1_kg + self.m2_kg) * self.r1_m * math.cos(q1) + g12, g12
+        return self.dynamics(q1, q2, 0.0, 0.0)[7:]
 
     def uncertainty(
         self, q1: float, q2: float, dq1: float, dq2: float
@@ -88,17 +124,19 @@ class Arm:
         tau1: float,
         tau2: float,
     ) -> tuple[float, float]:
-        """q̈ from M q̈ + C q̇ + G + Δ + d = τ, solving the 2x2 system in closed form."""
-        m2, r1, r2 = self.m2_kg, self.r1_m, self.r2_m
-        c2 = math.cos(q2)
-        b = m2 * r1 * r2
+        """q̈ from M q̈ + C q̇ + G + Δ + d = τ, solving the 2x2 system in closed form.
+
+        M, C and G are written out here rather than taken from `dynamics`: this runs four
+        times per RK4 step, and the call and the tuple would cost a third of its time.
+        """
+        b = self._b
+        bc = b * math.cos(q2)
         h = b * math.sin(q2)
-        m22 = m2 * r2 * r2
-        m12 = m22 + b * c2
-        m11 = (self.m1_kg + m2) * r1 * r1 + m22 + 2.0 * b * c2
-        g0 = self.g0_mps2
-        g2 = g0 * m2 * r2 * math.cos(q1 + q2)
-        g1 = g0 * (self.m1_kg + m2) * r1 * math.cos(q1) + g2
+        m22 = self._m22
+        m12 = m22 + bc
+        m11 = self._m11c + 2.0 * bc
+        g2 = self._g2c * math.cos(q1 + q2)
+        g1 = self._g1c * math.cos(q1) + g2
         if self.coulomb_of_position:
             s1 = (q1 > 0.0) - (q1 < 0.0)
             s2 = (q2 > 0.0) - (q2 < 0.0)

@@ -146,6 +146,14 @@ class SlaveState(NamedTuple):
     master_seq: int  # seq of the master sample last applied, -1 before the first
 
 
+class Start(NamedTuple):
+    """Realtime: the master announces when tick 0 is (wall clock) and the tick length."""
+
+    epoch_ns: int  # tick 0 [ns since the Unix epoch, master's clock]
+    dt_ns: int  # tick length [ns]
+    n_ticks: int  # ticks in the run
+
+
 class Grant(NamedTuple):
     """Lockstep: the relay allows a site to finish tick `tick`; `delivered` is the running
     count of state messages the relay has forwarded to that site so far."""
@@ -238,6 +246,9 @@ _VALIDATORS: dict[str, Callable[[Any], Any]] = {
     "t_send_ns": _integer("t_send_ns", 0),
     "master_seq": _integer("master_seq", -1),
     "tick": _integer("tick", 0),
+    "epoch_ns": _integer("epoch_ns", 0),
+    "dt_ns": _integer("dt_ns", 1),
+    "n_ticks": _integer("n_ticks", 0),
     "delivered": _integer("delivered", 0),
     "t_sim_s": _number("t_sim_s", 0.0, 1e9),
     "q_rad": _pair("q_rad", 1e3),
@@ -256,6 +267,7 @@ _RECORDS: dict[str, type] = {
     "master_state": MasterState,
     "slave_state": SlaveState,
     "grant": Grant,
+    "start": Start,
 }
 _KIND_OF: dict[type, str] = {v: k for k, v in _RECORDS.items()}
 _SCHEMAS = {
@@ -312,7 +324,7 @@ class Inbox:
     def __init__(
         self,
         record: type,
-        verify: Callable[[bytes, bytes | None], None] | None = None,
+        verify: Callable[[bytes, bytes | None], tuple[int, int]] | None = None,
     ) -> None:
         self._record = record
         self._verify = verify
@@ -320,19 +332,28 @@ class Inbox:
         self.arrived = 0
         self.accepted = 0
         self.drops: Counter[str] = Counter()
-        # latency of accepted samples: receiver clock - t_send_ns [ms]
+        # latency of every valid arrival: receiver clock - t_send_ns [ms]
         self.latency_ms = array("d")
+
+    def set_verifier(self, verify: Callable[[bytes, bytes | None], tuple[int, int]]) -> None:
+        """Authenticate every payload first: `verify` returns the authenticated (boot, seq) or
+        raises AuthError; the payload's own boot and seq must then match them."""
+        self._verify = verify
 
     def offer(self, payload: bytes, now_ns: int, attachment: bytes | None = None) -> bool:
         """Take one payload; True when it became the newest sample."""
         self.arrived += 1
         try:
-            if self._verify is not None:
-                self._verify(payload, attachment)
+            ids = self._verify(payload, attachment) if self._verify is not None else None
             msg = decode(payload, self._record)
         except ProtocolError as exc:
             self.drops[exc.reason] += 1
             return False
+        if ids is not None and ids != (msg.boot, msg.seq):
+            self.drops["auth_mismatch"] += 1
+            return False
+        # the link's latency counts every valid arrival, late (stale) ones included
+        self.latency_ms.append((now_ns - msg.t_send_ns) * 1e-6)
         latest = self.latest
         if latest is not None:
             if msg.boot == latest.boot:
@@ -347,7 +368,6 @@ class Inbox:
                 return False
         self.latest = msg
         self.accepted += 1
-        self.latency_ms.append((now_ns - msg.t_send_ns) * 1e-6)
         return True
 
     def counters(self) -> dict[str, Any]:

@@ -42,6 +42,8 @@ class ZenohOptions:
     extra: tuple[tuple[str, str], ...] = ()
     # Zenoh config file applied before everything above (deployment: TLS, ACL, …)
     config_file: str | None = None
+    # how long open() keeps trying the connect endpoints (a client fails without a router) [s]
+    connect_timeout_s: float = 30.0
 
 
 def zenoh_config(opts: ZenohOptions) -> zenoh.Config:
@@ -52,6 +54,8 @@ def zenoh_config(opts: ZenohOptions) -> zenoh.Config:
         conf.insert_json5("listen/endpoints", json.dumps(list(opts.listen)))
         conf.insert_json5("connect/endpoints", json.dumps(list(opts.connect)))
         conf.insert_json5("scouting/multicast/enabled", json.dumps(opts.multicast_scouting))
+        if opts.connect:
+            conf.insert_json5("connect/timeout_ms", str(int(opts.connect_timeout_s * 1000)))
         if opts.low_latency:
             conf.insert_json5("transport/unicast/lowlatency", "true")
             conf.insert_json5("transport/unicast/qos/enabled", "false")

@@ -34,9 +34,11 @@ class HjiRbfController:
 
     __slots__ = (
         "W",
+        "_alpha",
         "_arm",
         "_centres",
         "_cfg",
+        "_eta",
         "_gain",
         "_inv_2b2",
         "_rbf",
@@ -50,6 +52,8 @@ class HjiRbfController:
         # 1/(2γ²) + 1/2: the HJI damping on x2 (eq. 14)
         self._gain = 1.0 / (2.0 * cfg.gamma * cfg.gamma) + 0.5
         self._rbf = cfg.rbf_enabled
+        self._alpha = cfg.alpha
+        self._eta = cfg.eta
         n = len(self._centres)
         self.W: list[list[float]] = [[0.0] * n, [0.0] * n]
 
@@ -73,22 +77,18 @@ class HjiRbfController:
         qd1, qd2, dqd1, dqd2, ddqd1, ddqd2 = qd
         e1, e2 = q1 - qd1, q2 - qd2
         de1, de2 = dq1 - dqd1, dq2 - dqd2
-        alpha = self._cfg.alpha
+        alpha = self._alpha
         x21, x22 = de1 + alpha * e1, de2 + alpha * e2
-        arm = self._arm
-        m11, m12, m22 = arm.mass(q2)
-        c11, c12, c21, c22 = arm.coriolis(q2, dq1, dq2)
-        g1, g2 = arm.gravity(q1, q2)
+        m11, m12, m22, c11, c12, c21, c22, g1, g2 = self._arm.dynamics(q1, q2, dq1, dq2)
         # ω = α M ė + α C e
         w1 = alpha * (m11 * de1 + m12 * de2 + c11 * e1 + c12 * e2)
         w2 = alpha * (m12 * de1 + m22 * de2 + c21 * e1 + c22 * e2)
         if self._rbf:
             sig = self.sigma(e1, e2, de1, de2)
-            W0, W1 = W
             ws1 = ws2 = 0.0
-            for j, sj in enumerate(sig):
-                ws1 += W0[j] * sj
-                ws2 += W1[j] * sj
+            for w_1j, w_2j, sj in zip(W[0], W[1], sig, strict=True):
+                ws1 += w_1j * sj
+                ws2 += w_2j * sj
         else:
             sig, ws1, ws2 = [], 0.0, 0.0
         k = self._gain
@@ -102,7 +102,7 @@ class HjiRbfController:
         self, sig: list[float], x21: float, x22: float
     ) -> tuple[list[float], list[float]]:
         """Ŵ̇ = -η x2 σᵀ, row by row."""
-        eta = self._cfg.eta
+        eta = self._eta
         a, b = -eta * x21, -eta * x22
         return [a * s for s in sig], [b * s for s in sig]
 
@@ -117,8 +117,8 @@ class HjiRbfController:
         tau1, tau2, u1, u2, ws1, ws2, sig, x21, x22 = self.law(q, qd, self.W)
         norm = 0.0
         if self._rbf:
-            a = -dt * self._cfg.eta * x21
-            b = -dt * self._cfg.eta * x22
+            a = -dt * self._eta * x21
+            b = -dt * self._eta * x22
             W0, W1 = self.W
             W0 = [w + a * s for w, s in zip(W0, sig, strict=True)]
             W1 = [w + b * s for w, s in zip(W1, sig, strict=True)]

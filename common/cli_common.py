@@ -1,0 +1,162 @@
+"""Command-line options shared by the three processes (master site, slave site, netem relay)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from common.errors import TelerehabError
+from common.transport import ZenohOptions
+
+ENV_KEY = "TELEREHAB_KEY"
+
+
+def add_config_args(p: argparse.ArgumentParser) -> None:
+    """--config, --set, --duration, --seed."""
+    p.add_argument("--config", metavar="FILE", help="TOML config file (defaults: the SPEC's)")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override one setting, e.g. --set master.gamma=0.1 (repeatable)",
+    )
+    p.add_argument("--duration", type=float, metavar="S", help="simulated duration [s]")
+    p.add_argument("--seed", type=int, metavar="N", help="seed of every random choice")
+
+
+def add_zenoh_args(p: argparse.ArgumentParser, default_mode: str) -> None:
+    """--session, -l/--listen, -e/--connect, --mode, --zenoh-config, --no-low-latency."""
+    g = p.add_argument_group("zenoh")
+    g.add_argument(
+        "--session",
+        default="default",
+        metavar="NAME",
+        help="key namespace telerehab/NAME/... of the three processes (default: %(default)s)",
+    )
+    g.add_argument(
+        "-l",
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="Zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)",
+    )
+    g.add_argument(
+        "-e",
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="Zenoh endpoint to connect to, e.g. tcp/10.0.0.2:7447 (repeatable)",
+    )
+    g.add_argument(
+        "--mode",
+        choices=("peer", "client", "router"),
+        default=None,
+        help=f"Zenoh mode (default: {default_mode})",
+    )
+    g.add_argument(
+        "--zenoh-config",
+        metavar="FILE",
+        help="Zenoh JSON5 config applied first (TLS, access control; see docs/SECURITY.md)",
+    )
+    g.add_argument(
+        "--no-low-latency",
+        action="store_true",
+        help="use Zenoh's default transport instead of the low-latency one "
+        "(every process of a session must agree)",
+    )
+
+
+def add_run_args(p: argparse.ArgumentParser, *, site: bool) -> None:
+    """--clock, --out, --peer-timeout, --key-file (and --direct for sites)."""
+    p.add_argument(
+        "--clock",
+        choices=("realtime", "lockstep"),
+        default="realtime",
+        help="realtime: 1 kHz on the wall clock; lockstep: virtual time, tick by tick, "
+        "deterministic (default: %(default)s)",
+    )
+    p.add_argument("--out", metavar="DIR", help="write this process's traces and metrics here")
+    p.add_argument(
+        "--peer-timeout",
+        type=float,
+        default=30.0,
+        metavar="S",
+        help="give up when the other processes do not appear or go silent (default: %(default)s)",
+    )
+    p.add_argument(
+        "--key-file",
+        metavar="FILE",
+        help=f"pre-shared session key for message authentication (or ${ENV_KEY}); "
+        "see `telerehab keygen`",
+    )
+    if site:
+        p.add_argument(
+            "--direct",
+            action="store_true",
+            help="talk to the peer site directly, without the netem relay",
+        )
+    p.add_argument("--log-level", default="INFO", help="logging level (default: %(default)s)")
+
+
+def zenoh_options(args: argparse.Namespace, default_mode: str) -> ZenohOptions:
+    """ZenohOptions from the parsed arguments; `auto` picks peer when listening, else client."""
+    mode = args.mode or default_mode
+    if mode == "auto":
+        mode = "peer" if args.listen else "client"
+    return ZenohOptions(
+        mode=mode,
+        listen=tuple(args.listen),
+        connect=tuple(args.connect),
+        low_latency=not args.no_low_latency,
+        config_file=args.zenoh_config,
+    )
+
+
+def resolve_config(args: argparse.Namespace) -> Any:
+    """The Config of --config, --set, --duration and --seed."""
+    from common.config import load_config
+
+    overrides = list(args.overrides)
+    if args.duration is not None:
+        overrides.append(f"run.duration_s={args.duration}")
+    if args.seed is not None:
+        overrides.append(f"run.seed={args.seed}")
+    return load_config(args.config, overrides)
+
+
+def session_key(args: argparse.Namespace) -> bytes | None:
+    """The session key from --key-file or $TELEREHAB_KEY, or None (authentication off)."""
+    from common.auth import load_key
+
+    return load_key(args.key_file, ENV_KEY)
+
+
+def run_process_main(
+    prog: str,
+    argv: Sequence[str] | None,
+    parser: argparse.ArgumentParser,
+    build: Callable[[argparse.Namespace], Callable[[], Any]],
+) -> int:
+    """Parse, configure logging, build and run; a TelerehabError is one line on stderr."""
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=getattr(logging, str(args.log_level).upper(), logging.INFO),
+        format=f"%(asctime)s {prog} %(levelname)s %(message)s",
+        stream=sys.stderr,
+    )
+    try:
+        run = build(args)
+        run()
+    except TelerehabError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+    return 0

@@ -1,0 +1,123 @@
+"""Real-time pacing at 1 kHz: absolute deadlines, sleep then spin, and what the loop missed.
+
+Sleeping `period` each tick drifts (815-887 Hz measured on this kind of VM); sleeping to an
+absolute deadline holds the rate, and spinning the last ~300 µs tightens the wake-up. The
+clock and sleep functions are injected so tests can drive the pacer with a fake clock.
+"""
+
+from __future__ import annotations
+
+import time
+from array import array
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+
+class Pacer:
+    """Wakes the caller at start + k·period on a monotonic clock."""
+
+    __slots__ = ("_clock", "_sleep", "period_ns", "spin_ns", "start_ns")
+
+    def __init__(
+        self,
+        period_ns: int,
+        start_ns: int,
+        *,
+        spin_ns: int = 300_000,
+        clock: Callable[[], int] = time.monotonic_ns,
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
+        self.period_ns = period_ns
+        self.start_ns = start_ns
+        self.spin_ns = spin_ns
+        self._clock = clock
+        self._sleep = sleep
+
+    def deadline_ns(self, k: int) -> int:
+        """When tick k is due."""
+        return self.start_ns + k * self.period_ns
+
+    def wait(self, k: int) -> int:
+        """Block until tick k is due; return the clock reading at wake-up."""
+        deadline = self.start_ns + k * self.period_ns
+        clock = self._clock
+        now = clock()
+        remaining = deadline - now - self.spin_ns
+        if remaining > 0:
+            self._sleep(remaining * 1e-9)
+        now = clock()
+        while now < deadline:
+            now = clock()
+        return now
+
+
+class TickTiming:
+    """Per-tick wake-up lateness and work time; summarised as miss rate, jitter and stalls.
+
+    A tick misses its deadline when its work ends after the next tick is due (the loop then
+    runs late ticks back to back to catch up, so simulated time stays locked to wall time).
+    Period jitter is |start(k) - start(k-1) - period|.
+    """
+
+    __slots__ = ("_end", "_start", "pacer", "period_ns")
+
+    def __init__(self, pacer: Pacer) -> None:
+        self.pacer = pacer
+        self.period_ns = pacer.period_ns
+        self._start = array("q")
+        self._end = array("q")
+
+    def record(self, start_ns: int, end_ns: int) -> None:
+        self._start.append(start_ns)
+        self._end.append(end_ns)
+
+    def __len__(self) -> int:
+        return len(self._start)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """start, end and deadline of every tick [ns, monotonic]."""
+        n = len(self._start)
+        start = np.frombuffer(self._start, dtype=np.int64, count=n)
+        end = np.frombuffer(self._end, dtype=np.int64, count=n)
+        deadline = self.pacer.start_ns + np.arange(n, dtype=np.int64) * self.period_ns
+        return {"start_ns": start, "end_ns": end, "deadline_ns": deadline}
+
+    def summary(self, stall_ms: float = 5.0) -> dict[str, Any]:
+        """Miss rate, jitter and lateness percentiles, and the stalls longer than stall_ms."""
+        a = self.arrays()
+        n = len(a["start_ns"])
+        if n == 0:
+            return {"ticks": 0, "deadline_misses": 0, "deadline_miss_rate": None}
+        late = (a["start_ns"] - a["deadline_ns"]) / 1e3  # µs
+        work = (a["end_ns"] - a["start_ns"]) / 1e3
+        missed = a["end_ns"] > a["deadline_ns"] + self.period_ns
+        jitter = np.abs(np.diff(a["start_ns"]) - self.period_ns) / 1e3 if n > 1 else np.zeros(1)
+        stall_idx = np.flatnonzero(late > stall_ms * 1e3)
+        # a stall is a run of late ticks: report where each run starts and its worst lateness
+        runs = []
+        if stall_idx.size:
+            runs = np.split(stall_idx, np.flatnonzero(np.diff(stall_idx) > 1) + 1)
+        stalls = [{"tick": int(r[0]), "late_ms": float(late[r].max() / 1e3)} for r in runs[:50]]
+        return {
+            "ticks": n,
+            "deadline_misses": int(missed.sum()),
+            "deadline_miss_rate": float(missed.mean()),
+            "period_jitter_us": {
+                "p50": float(np.percentile(jitter, 50)),
+                "p99": float(np.percentile(jitter, 99)),
+                "max": float(jitter.max()),
+            },
+            "wake_lateness_us": {
+                "p50": float(np.percentile(late, 50)),
+                "p99": float(np.percentile(late, 99)),
+                "max": float(late.max()),
+            },
+            "work_us": {
+                "p50": float(np.percentile(work, 50)),
+                "p99": float(np.percentile(work, 99)),
+            },
+            "stalls": stalls,
+            "stall_count": len(runs),
+        }

@@ -1,0 +1,279 @@
+"""`telerehab run`: start master, slave and relay locally as one process group, watch them,
+stop them all on exit or Ctrl-C, and merge their outputs into one run folder."""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any, Literal
+
+from common.config import Config, config_to_toml
+from common.errors import TelerehabError, TransportError
+from common.merge import merge_run
+from common.transport import READY_PREFIX
+
+log = logging.getLogger(__name__)
+
+ROLES = ("netem", "master", "slave")
+MODULES = {"netem": "netem", "master": "master_site", "slave": "slave_site"}
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nobody listens on right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class LaunchOptions:
+    """What `telerehab run` starts and where its outputs go."""
+
+    out_dir: Path
+    session: str = "run"
+    clock: Literal["realtime", "lockstep"] = "realtime"
+    # master and slave talk directly, no relay
+    direct: bool = False
+    key_file: str | None = None
+    # show a live status table (when stdout is a terminal)
+    show_status: bool = True
+    figures: bool = True
+    ready_timeout_s: float = 60.0
+    peer_timeout_s: float = 30.0
+    # extra arguments per role, e.g. {"master": ["--log-level", "DEBUG"]}
+    extra_args: dict[str, list[str]] = field(default_factory=dict)
+
+
+@dataclass
+class Proc:
+    """One child process and what it printed."""
+
+    role: str
+    popen: subprocess.Popen[str]
+    log_path: Path
+    ready: threading.Event = field(default_factory=threading.Event)
+    ready_line: str = ""
+    lines: list[str] = field(default_factory=list)
+
+
+def _pump(proc: Proc, stream: IO[str], log_file: IO[str]) -> None:
+    """Copy a child's output to its log file, noting its readiness line."""
+    with log_file:
+        for line in stream:
+            log_file.write(line)
+            log_file.flush()
+            proc.lines.append(line.rstrip("\n"))
+            if line.startswith(READY_PREFIX) and not proc.ready.is_set():
+                proc.ready_line = line.strip()
+                proc.ready.set()
+
+
+class Launch:
+    """The three processes of one local run."""
+
+    def __init__(self, cfg: Config, opts: LaunchOptions) -> None:
+        self.cfg = cfg
+        self.opts = opts
+        self.procs: dict[str, Proc] = {}
+        self.pgid: int | None = None
+        self.port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+
+    def command(self, role: str) -> list[str]:
+        """The command line that starts one role."""
+        o = self.opts
+        cmd = [sys.executable, "-m", MODULES[role], "--config", str(o.out_dir / "config.toml")]
+        cmd += ["--session", o.session, "--clock", o.clock, "--out", str(o.out_dir / role)]
+        cmd += ["--peer-timeout", str(o.peer_timeout_s)]
+        if o.direct:
+            cmd += ["-l", self.endpoint] if role == "slave" else ["-e", self.endpoint]
+            cmd += ["--direct"]
+        elif role == "netem":
+            cmd += ["-l", self.endpoint]
+        else:
+            cmd += ["-e", self.endpoint]
+        if o.key_file and role != "netem":
+            cmd += ["--key-file", o.key_file]
+        return cmd + o.extra_args.get(role, [])
+
+    def start(self) -> None:
+        """Start every process in one process group and wait for each readiness line."""
+        o = self.opts
+        o.out_dir.mkdir(parents=True, exist_ok=True)
+        (o.out_dir / "config.toml").write_text(config_to_toml(self.cfg), encoding="utf-8")
+        # the process that listens starts first, so the others find it when they connect
+        first = "slave" if o.direct else "netem"
+        self._spawn(first)
+        self._wait_ready([first])
+        others = ["master"] if o.direct else ["master", "slave"]
+        for role in others:
+            self._spawn(role)
+        self._wait_ready(others)
+
+    def _spawn(self, role: str) -> None:
+        o = self.opts
+        (o.out_dir / role).mkdir(parents=True, exist_ok=True)
+        log_path = o.out_dir / f"{role}.log"
+        log_file = open(log_path, "w", encoding="utf-8")  # noqa: SIM115 (the pump owns it)
+        popen = subprocess.Popen(
+            self.command(role),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+            # one process group for all three, so a signal to the group reaches every one
+            process_group=0 if self.pgid is None else self.pgid,
+        )
+        if self.pgid is None:
+            self.pgid = popen.pid
+        proc = Proc(role, popen, log_path)
+        threading.Thread(target=_pump, args=(proc, popen.stdout, log_file), daemon=True).start()
+        self.procs[role] = proc
+
+    def _wait_ready(self, roles: list[str]) -> None:
+        deadline = time.monotonic() + self.opts.ready_timeout_s
+        for role in roles:
+            proc = self.procs[role]
+            while not proc.ready.wait(0.05):
+                if proc.popen.poll() is not None:
+                    raise TransportError(
+                        f"{proc.role} exited with code {proc.popen.returncode} before it was "
+                        f"ready:\n{self._tail(proc)}"
+                    )
+                if time.monotonic() > deadline:
+                    raise TransportError(
+                        f"{proc.role} was not ready within {self.opts.ready_timeout_s:g} s"
+                    )
+
+    @staticmethod
+    def _tail(proc: Proc, n: int = 15) -> str:
+        return "\n".join("    " + line for line in proc.lines[-n:])
+
+    def wait(self, timeout_s: float | None = None) -> dict[str, int]:
+        """Wait for every process to exit; returns their exit codes."""
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        codes = {}
+        for role, proc in self.procs.items():
+            remaining = None if deadline is None else max(0.0, deadline - time.monotonic())
+            codes[role] = proc.popen.wait(remaining)
+        return codes
+
+    def stop(self, grace_s: float = 10.0) -> None:
+        """SIGTERM the group, then SIGKILL what is still there after grace_s."""
+        if self.pgid is None:
+            return
+        alive = [p for p in self.procs.values() if p.popen.poll() is None]
+        if not alive:
+            return
+        try:
+            os.killpg(self.pgid, signal.SIGTERM)
+        except ProcessLookupError:
+            return
+        deadline = time.monotonic() + grace_s
+        for p in alive:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                p.popen.wait(max(0.0, deadline - time.monotonic()))
+        if any(p.popen.poll() is None for p in alive):
+            log.warning("processes still alive after SIGTERM, sending SIGKILL")
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(self.pgid, signal.SIGKILL)
+
+
+def _status_watch(launch: Launch, stop: threading.Event) -> None:
+    """A live table of the sites' status messages (only on a terminal)."""
+    import msgpack
+    import zenoh
+    from rich.live import Live
+    from rich.table import Table
+
+    from common.protocol import Keys
+    from common.transport import ZenohOptions, open_session
+
+    latest: dict[str, dict[str, Any]] = {}
+
+    def on_status(sample: zenoh.Sample) -> None:
+        try:
+            status = msgpack.unpackb(sample.payload.to_bytes())
+        except (ValueError, msgpack.UnpackException):
+            return
+        if isinstance(status, dict):
+            latest[str(status.get("role"))] = status
+
+    def table() -> Table:
+        t = Table(title=f"telerehab run - session {launch.opts.session} ({launch.opts.clock})")
+        for col in ("site", "tick", "t_sim [s]", "received", "rejected", "safety"):
+            t.add_column(col)
+        for role in ("master", "slave"):
+            s = latest.get(role, {})
+            t.add_row(
+                role,
+                str(s.get("tick", "-")),
+                f"{s.get('t_sim_s', 0.0):.2f}",
+                str(s.get("received", "-")),
+                str(s.get("rejected", "-")),
+                str(s.get("safety", "")),
+            )
+        return t
+
+    keys = Keys(launch.opts.session)
+    opts = ZenohOptions(mode="client", connect=(launch.endpoint,))
+    session = open_session(opts)
+    try:
+        session.declare_subscriber(keys.status("*"), on_status)
+        with Live(table(), refresh_per_second=4, transient=True) as live:
+            while not stop.wait(0.25):
+                live.update(table())
+    finally:
+        session.close()
+
+
+def launch_run(
+    cfg: Config, opts: LaunchOptions, run_info: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """Run the three processes to the end (or Ctrl-C) and merge their outputs; the metrics."""
+    launch = Launch(cfg, opts)
+    started = time.perf_counter()
+    watcher_stop = threading.Event()
+    interrupted = False
+    try:
+        launch.start()
+        if opts.show_status and sys.stdout.isatty():
+            threading.Thread(target=_status_watch, args=(launch, watcher_stop), daemon=True).start()
+        codes = launch.wait()
+    except KeyboardInterrupt:
+        interrupted = True
+        launch.stop()
+        codes = {r: p.popen.wait() for r, p in launch.procs.items()}
+    except TelerehabError:
+        launch.stop()
+        raise
+    finally:
+        watcher_stop.set()
+        launch.stop()
+    wall_s = time.perf_counter() - started
+    info = {
+        "transport": "zenoh",
+        "clock": opts.clock,
+        "direct": opts.direct,
+        "session": opts.session,
+        "exit_codes": codes,
+        "interrupted": interrupted,
+        **(run_info or {}),
+    }
+    metrics = merge_run(opts.out_dir, wall_s=wall_s, run_info=info, figures=opts.figures)
+    failed = {r: c for r, c in codes.items() if c != 0}
+    if failed and not interrupted:
+        tails = "\n".join(
+            f"  {r} (exit {c}):\n{launch._tail(launch.procs[r])}" for r, c in failed.items()
+        )
+        raise TransportError(f"processes failed; logs in {opts.out_dir}:\n{tails}")
+    return metrics

@@ -1,0 +1,89 @@
+"""Merge what the three processes wrote into one run folder with the SPEC §7 contract.
+
+Each process writes into its own subfolder: `master/master.parquet` + `master/master.json`,
+`slave/...`, `netem/netem.json`. The merged `metrics.json` is computed by the same functions
+as the in-process engine's, from the same quantities, so the two agree number for number.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+from common.config import config_from_dict
+from common.metrics import compute_metrics, link_metrics
+from common.results import write_outputs
+from common.tracefile import read_trace
+
+log = logging.getLogger(__name__)
+
+
+def _read_json(path: Path) -> dict[str, Any] | None:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        return None
+
+
+def _columns(table: Any) -> dict[str, Any]:
+    return {name: table.column(name).to_numpy() for name in table.column_names}
+
+
+def merge_run(
+    out_dir: Path,
+    *,
+    wall_s: float | None,
+    run_info: dict[str, Any],
+    figures: bool = True,
+) -> dict[str, Any]:
+    """Read the per-process outputs under out_dir and write the merged run outputs there."""
+    sites = {role: _read_json(out_dir / role / f"{role}.json") for role in ("master", "slave")}
+    netem = _read_json(out_dir / "netem" / "netem.json")
+    traces = {}
+    for role in ("master", "slave"):
+        try:
+            traces[role] = read_trace(out_dir / role / role)
+        except (FileNotFoundError, OSError) as exc:
+            raise FileNotFoundError(f"no {role} trace in {out_dir / role}: {exc}") from exc
+    any_site = next(s for s in sites.values() if s is not None)
+    cfg = config_from_dict(any_site["config"])
+    channel = netem["stats"] if netem is not None else {"m2s": None, "s2m": None}
+    network: dict[str, Any] = {}
+    for direction, sender, receiver in (("m2s", "master", "slave"), ("s2m", "slave", "master")):
+        snd, rcv = sites[sender], sites[receiver]
+        if snd is None or rcv is None:
+            network[direction] = None
+            continue
+        network[direction] = link_metrics(
+            snd["sent"], rcv["inbox"], rcv["inbox"]["latency_ms"], channel[direction]
+        )
+    site_timing = {role: (s["timing"] if s else None) for role, s in sites.items()}
+    misses = [t.get("deadline_miss_rate") for t in site_timing.values() if t]
+    misses = [m for m in misses if m is not None]
+    timing = {
+        "wall_s": wall_s,
+        "real_time_factor": (cfg.run.duration_s / wall_s) if wall_s else None,
+        "deadline_miss_rate": max(misses) if misses else None,
+        "sites": site_timing,
+    }
+    info = {
+        **run_info,
+        "completed": {role: bool(s and s["completed"]) for role, s in sites.items()},
+        "errors": {
+            role: s.get("error")
+            for role, s in {**sites, "netem": netem}.items()
+            if s and s.get("error")
+        },
+        "ticks": {
+            role: (s["ticks"] if s else None) for role, s in {**sites, "netem": netem}.items()
+        },
+    }
+    if netem is not None:
+        info["netem_events"] = netem.get("events", [])
+    metrics = compute_metrics(
+        cfg, _columns(traces["master"]), _columns(traces["slave"]), network, timing, info
+    )
+    write_outputs(out_dir, metrics, traces["master"], traces["slave"], figures=figures)
+    return metrics

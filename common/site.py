@@ -1,0 +1,478 @@
+"""The site runtime: a master or slave core wired to Zenoh, a clock, files and Rerun.
+
+The pure cores do the physics and control; this shell only moves their messages, paces
+their ticks and writes what they recorded. Each tick is the same three calls as in the
+in-process engine: `outgoing` (publish the state at t_k), deliver the peer's samples due
+by t_k (`receive`), `step`. What "due by t_k" means depends on the clock:
+
+- lockstep via the relay: the relay grants tick k once it has both sites' tick-k states and
+  has forwarded what its channel model delivers at t_k; the grant carries how many messages
+  it has forwarded to this site so far, and the site waits until it has them all.
+- lockstep direct: a perfect link; each site waits for the peer's tick-k state.
+- realtime: tick k runs at epoch + k·dt on the wall clock; whatever has arrived is applied.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import queue
+import signal
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import msgpack
+import zenoh
+
+from common.auth import Signer, Verifier
+from common.clock import Pacer, TickTiming
+from common.config import Config, config_to_dict
+from common.engine import load_trajectory
+from common.errors import TransportError
+from common.metrics import percentiles_ms, write_metrics
+from common.protocol import Grant, Keys, Start, decode, encode
+from common.tracefile import TraceFile
+from common.transport import PeerWatch, ZenohOptions, open_session, ready_line, wait_matching
+
+log = logging.getLogger(__name__)
+
+Role = Literal["master", "slave"]
+PEER = {"master": "slave", "slave": "master"}
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class SiteOptions:
+    """How a site runs: its role, session, Zenoh endpoints, clock and outputs."""
+
+    role: Role
+    # key namespace: every key is under telerehab/<session>/
+    session: str = "default"
+    zenoh: ZenohOptions = field(default_factory=ZenohOptions)
+    clock: Literal["realtime", "lockstep"] = "realtime"
+    # talk to the peer directly instead of through the netem relay
+    direct: bool = False
+    # folder for <role>.parquet, <role>.json (and the trace stream while running)
+    out_dir: Path | None = None
+    # how long to wait for the peers to appear, and in lockstep for each tick [s]
+    peer_timeout_s: float = 30.0
+    # pre-shared session key for end-to-end message authentication (None: off)
+    key: bytes | None = None
+    # realtime: lead time between the start announcement and tick 0 [s]
+    start_lead_s: float = 0.2
+    # status publication period [ticks]
+    status_every: int = 100
+    # trace flush period [ticks] (a killed site loses at most this many rows)
+    flush_every: int = 1000
+
+
+@dataclass
+class SiteReport:
+    """What a finished site hands back (and writes to <role>.json)."""
+
+    role: str
+    ticks: int
+    completed: bool
+    metrics: dict[str, Any]
+
+
+class _Stop:
+    """Set by SIGINT/SIGTERM (or a caller): the loop ends after the current tick."""
+
+    def __init__(self, external: threading.Event | None) -> None:
+        self.event = external or threading.Event()
+        self.signal: int | None = None
+
+    def install(self) -> None:
+        if threading.current_thread() is not threading.main_thread():
+            return
+
+        def handler(signum: int, _frame: Any) -> None:
+            self.signal = signum
+            self.event.set()
+
+        signal.signal(signal.SIGINT, handler)
+        signal.signal(signal.SIGTERM, handler)
+
+
+def make_core(cfg: Config, role: Role, boot_ns: int) -> Any:
+    """The pure core of a role."""
+    trajectory = load_trajectory(cfg)
+    if role == "master":
+        from master_site.core import MasterCore
+
+        return MasterCore(cfg, trajectory, boot_ns=boot_ns)
+    from slave_site.core import SlaveCore
+
+    return SlaveCore(cfg, trajectory, boot_ns=boot_ns)
+
+
+class Site:
+    """One running site: Zenoh entities, the core, the clock loop and the outputs."""
+
+    def __init__(self, cfg: Config, opts: SiteOptions, stop: threading.Event | None = None):
+        self.cfg = cfg
+        self.opts = opts
+        self.role = opts.role
+        self.peer = PEER[opts.role]
+        self.keys = Keys(opts.session)
+        self.boot_ns = time.time_ns()
+        self.core = make_core(cfg, opts.role, self.boot_ns)
+        self._stop = _Stop(stop)
+        self._inbox: queue.SimpleQueue[tuple[str, bytes, bytes | None]] = queue.SimpleQueue()
+        self._signer = Signer(opts.key, opts.session) if opts.key else None
+        self._out_key = self.keys.outbound(self.role)
+        self._in_key = self.keys.inbound(self.role, opts.direct)
+        if opts.key:
+            verifier = Verifier(opts.key, opts.session)
+            in_key = self._in_key
+
+            def verify(payload: bytes, attachment: bytes | None) -> tuple[int, int]:
+                return verifier.verify(in_key, payload, attachment)
+
+            self.core.inbox.set_verifier(verify)
+        self.received = 0
+        self.timing: TickTiming | None = None
+        self._trace_file: TraceFile | None = None
+        self._status_extra: dict[str, Any] = {}
+
+    # -- Zenoh callbacks (Zenoh threads) -----------------------------------------------------
+
+    def _on_data(self, sample: zenoh.Sample) -> None:
+        att = sample.attachment
+        self._inbox.put(
+            ("d", sample.payload.to_bytes(), att.to_bytes() if att is not None else None)
+        )
+
+    def _on_grant(self, sample: zenoh.Sample) -> None:
+        self._inbox.put(("g", sample.payload.to_bytes(), None))
+
+    def _on_start(self, sample: zenoh.Sample) -> None:
+        self._inbox.put(("s", sample.payload.to_bytes(), None))
+
+    # -- helpers ----------------------------------------------------------------------------
+
+    def _publish_state(self, pub: zenoh.Publisher, send_ns: int) -> None:
+        core = self.core
+        payload = core.outgoing(send_ns)
+        if self._signer is not None:
+            att = self._signer.attachment(self._out_key, core.boot_ns, core.k, payload)
+            pub.put(payload, attachment=att)
+        else:
+            pub.put(payload)
+
+    def _next(self, timeout_s: float, waiting_for: str) -> tuple[str, bytes, bytes | None]:
+        """The next inbound item; a stop request or a silent peer ends the run."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            if self._stop.event.is_set():
+                raise _Stopped
+            try:
+                return self._inbox.get(timeout=0.1)
+            except queue.Empty:
+                if time.monotonic() > deadline:
+                    raise TransportError(
+                        f"{self.role}: {waiting_for} did not come within {timeout_s:g} s"
+                    ) from None
+
+    def _publish_status(self, pub: zenoh.Publisher, **extra: Any) -> None:
+        core = self.core
+        status = {
+            "v": 1,
+            "kind": "status",
+            "role": self.role,
+            "tick": core.k,
+            "t_sim_s": core.t,
+            "received": core.inbox.accepted,
+            "rejected": sum(core.inbox.drops.values()),
+            **self._status_extra,
+            **extra,
+        }
+        if self.role == "slave":
+            status["safety"] = core.safety
+        pub.put(msgpack.packb(status))
+
+    def _flush_trace(self) -> None:
+        if self._trace_file is not None:
+            self._trace_file.write(self.core.trace.take_new())
+
+    # -- the run ----------------------------------------------------------------------------
+
+    def run(self) -> SiteReport:
+        """Join the session, run every tick, write the outputs; returns the site report."""
+        self._stop.install()
+        opts = self.opts
+        if opts.out_dir is not None:
+            opts.out_dir.mkdir(parents=True, exist_ok=True)
+            self._trace_file = TraceFile(opts.out_dir / self.role, self.core.trace.columns)
+        n_ticks = self.cfg.run.n_ticks
+        completed = False
+        error: str | None = None
+        wall_start = time.perf_counter()
+        session = open_session(opts.zenoh)
+        try:
+            out_pub = session.declare_publisher(
+                self._out_key, congestion_control=zenoh.CongestionControl.BLOCK
+            )
+            status_pub = session.declare_publisher(self.keys.status(self.role))
+            session.declare_subscriber(self._in_key, self._on_data)
+            lockstep = opts.clock == "lockstep"
+            relay = not opts.direct
+            if lockstep and relay:
+                session.declare_subscriber(self.keys.grant(self.role), self._on_grant)
+            start_pub = None
+            if not lockstep:
+                if self.role == "master":
+                    start_pub = session.declare_publisher(self.keys.start)
+                else:
+                    session.declare_subscriber(self.keys.start, self._on_start)
+            peers = [self.keys.alive(self.peer)] + ([self.keys.alive("netem")] if relay else [])
+            watch = PeerWatch(session, self.keys.alive("*"))
+            # the token says: this site's subscribers are declared; every process then waits
+            # for the others' tokens and for its own publishers to match before tick 0
+            token = session.liveliness().declare_token(self.keys.alive(self.role))
+            print(
+                ready_line(
+                    self.role,
+                    opts.session,
+                    clock=opts.clock,
+                    direct=opts.direct,
+                    listen=",".join(opts.zenoh.listen) or "-",
+                    connect=",".join(opts.zenoh.connect) or "-",
+                ),
+                flush=True,
+            )
+            watch.wait(peers, opts.peer_timeout_s, f"{self.role} waiting for its peers")
+            wait_matching([out_pub], opts.peer_timeout_s, f"{self.role} state publisher")
+            log.info(
+                "%s: peers %s alive, %d ticks, clock %s", self.role, peers, n_ticks, opts.clock
+            )
+            try:
+                if lockstep:
+                    self._run_lockstep(out_pub, status_pub, n_ticks, relay)
+                else:
+                    self._run_realtime(out_pub, status_pub, start_pub, n_ticks)
+                completed = self.core.k >= n_ticks
+            except _Stopped:
+                log.warning(
+                    "%s: stopped by %s at tick %d", self.role, self._signal_name(), self.core.k
+                )
+            except TransportError as exc:
+                error = str(exc)
+                log.error("%s", exc)
+            self._on_finish(status_pub)
+            self._publish_status(status_pub, done=True, completed=completed)
+            token.undeclare()
+            watch.close()
+        finally:
+            session.close()
+        wall_s = time.perf_counter() - wall_start
+        report = self._write_outputs(completed, wall_s, error)
+        if error is not None and not self._stop.event.is_set():
+            raise TransportError(error)
+        return report
+
+    def _on_finish(self, status_pub: zenoh.Publisher) -> None:
+        """Hook for the role-specific end of a run (the slave's protective stop)."""
+
+    def _signal_name(self) -> str:
+        return signal.Signals(self._stop.signal).name if self._stop.signal else "request"
+
+    def _run_lockstep(
+        self, out_pub: zenoh.Publisher, status_pub: zenoh.Publisher, n_ticks: int, relay: bool
+    ) -> None:
+        core = self.core
+        dt_ns = self.cfg.run.dt_ns
+        timeout = self.opts.peer_timeout_s
+        status_every, flush_every = self.opts.status_every, self.opts.flush_every
+        for k in range(n_ticks):
+            now = k * dt_ns
+            self._publish_state(out_pub, now)
+            if relay:
+                total = None
+                while total is None or self.received < total:
+                    kind, payload, att = self._next(timeout, f"grant for tick {k}")
+                    if kind == "d":
+                        core.receive(payload, now, att)
+                        self.received += 1
+                    elif kind == "g":
+                        grant = decode(payload, Grant)
+                        if grant.tick != k:
+                            raise TransportError(f"{self.role}: got grant {grant.tick} at tick {k}")
+                        total = grant.delivered
+            else:
+                # direct: a perfect link; the peer's tick-k state completes the tick
+                got_k = False
+                while not got_k:
+                    kind, payload, att = self._next(timeout, f"{self.peer} state of tick {k}")
+                    if kind != "d":
+                        continue
+                    core.receive(payload, now, att)
+                    self.received += 1
+                    latest = core.inbox.latest
+                    got_k = latest is not None and latest.seq >= k
+            core.step()
+            if (k + 1) % flush_every == 0:
+                self._flush_trace()
+            if (k + 1) % status_every == 0:
+                self._publish_status(status_pub)
+
+    def _wait_start(self, start_pub: zenoh.Publisher | None, n_ticks: int) -> int:
+        """Agree on tick 0: the master announces a wall-clock epoch, the slave adopts it.
+
+        Returns tick 0's time on this host's monotonic clock. Two hosts whose clocks differ
+        start up to that difference apart; the slave then takes the announcement's arrival
+        plus the lead instead of an epoch already in its past.
+        """
+        lead_ns = int(self.opts.start_lead_s * 1e9)
+        offset = time.time_ns() - time.monotonic_ns()
+        if start_pub is not None:
+            wait_matching([start_pub], self.opts.peer_timeout_s, "start announcement")
+            epoch = time.time_ns() + lead_ns
+            start_pub.put(encode(Start(epoch, self.cfg.run.dt_ns, n_ticks)))
+            return epoch - offset
+        while True:
+            kind, payload, _ = self._next(self.opts.peer_timeout_s, "the master's start")
+            if kind == "s":
+                start = decode(payload, Start)
+                break
+            if kind == "d":
+                self.core.receive(payload, time.time_ns(), _)
+        local = start.epoch_ns - offset
+        now = time.monotonic_ns()
+        if not now <= local <= now + 10 * lead_ns:
+            log.warning(
+                "start epoch is %.1f ms off this host's clock; starting %d ms from now",
+                (local - now - lead_ns) / 1e6,
+                lead_ns // 1_000_000,
+            )
+            local = now + lead_ns
+        return local
+
+    def _run_realtime(
+        self,
+        out_pub: zenoh.Publisher,
+        status_pub: zenoh.Publisher,
+        start_pub: zenoh.Publisher | None,
+        n_ticks: int,
+    ) -> None:
+        core = self.core
+        start_mono = self._wait_start(start_pub, n_ticks)
+        pacer = Pacer(self.cfg.run.dt_ns, start_mono)
+        self.timing = timing = TickTiming(pacer)
+        inbox = self._inbox
+        stop = self._stop.event
+        status_every, flush_every = self.opts.status_every, self.opts.flush_every
+        clock = time.monotonic_ns
+        wall = time.time_ns
+        for k in range(n_ticks):
+            if stop.is_set():
+                raise _Stopped
+            begin = pacer.wait(k)
+            self._publish_state(out_pub, wall())
+            now = wall()
+            while True:
+                try:
+                    kind, payload, att = inbox.get_nowait()
+                except queue.Empty:
+                    break
+                if kind == "d":
+                    core.receive(payload, now, att)
+                    self.received += 1
+            core.step()
+            timing.record(begin, clock())
+            if (k + 1) % flush_every == 0:
+                self._flush_trace()
+            if (k + 1) % status_every == 0:
+                self._publish_status(status_pub)
+
+    # -- outputs ----------------------------------------------------------------------------
+
+    def site_metrics(self, completed: bool, wall_s: float, error: str | None) -> dict[str, Any]:
+        """This site's half of the results contract (merged by the launcher)."""
+        core = self.core
+        inbox = core.inbox
+        timing: dict[str, Any] = {"wall_s": wall_s}
+        if self.timing is not None:
+            timing.update(self.timing.summary())
+        return {
+            "schema": "telerehab.site/1",
+            "role": self.role,
+            "session": self.opts.session,
+            "clock": self.opts.clock,
+            "direct": self.opts.direct,
+            "boot_ns": self.boot_ns,
+            "ticks": core.k,
+            "completed": completed,
+            "error": error,
+            "sent": core.sent,
+            "inbox": {**inbox.counters(), "latency_ms": percentiles_ms(inbox.latency_ms)},
+            "timing": timing,
+            "config": config_to_dict(self.cfg),
+        }
+
+    def _write_outputs(self, completed: bool, wall_s: float, error: str | None) -> SiteReport:
+        metrics = self.site_metrics(completed, wall_s, error)
+        if self.opts.out_dir is not None and self._trace_file is not None:
+            self._flush_trace()
+            self._trace_file.finish()
+            write_metrics(self.opts.out_dir / f"{self.role}.json", metrics)
+            if self.timing is not None and len(self.timing):
+                _write_timing(self.opts.out_dir / f"{self.role}_timing.parquet", self.timing)
+        return SiteReport(self.role, self.core.k, completed, metrics)
+
+
+class _Stopped(Exception):
+    """The run was asked to stop (signal or caller)."""
+
+
+def _write_timing(path: Path, timing: TickTiming) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    pq.write_table(pa.table(timing.arrays()), path)
+
+
+def run_site(cfg: Config, opts: SiteOptions, stop: threading.Event | None = None) -> SiteReport:
+    """Run one site to completion (or until stopped); the entry point tests can call."""
+    return Site(cfg, opts, stop).run()
+
+
+def build_parser(role: Role) -> argparse.ArgumentParser:
+    """The command line of one site."""
+    from common.cli_common import add_config_args, add_run_args, add_zenoh_args
+
+    what = "therapist's master" if role == "master" else "patient's slave"
+    p = argparse.ArgumentParser(
+        prog=f"telerehab-{role}",
+        description=f"The {what} site of a telerehab session, as one process. It prints one "
+        "'telerehab-ready' line and declares a Zenoh liveliness token when ready.",
+    )
+    add_config_args(p)
+    add_zenoh_args(p, "auto (peer when listening, client otherwise)")
+    add_run_args(p, site=True)
+    return p
+
+
+def site_main(role: Role, argv: list[str] | None = None) -> int:
+    """`python -m master_site` / `python -m slave_site`."""
+    from common.cli_common import resolve_config, run_process_main, session_key, zenoh_options
+
+    def build(args: argparse.Namespace) -> Callable[[], Any]:
+        cfg = resolve_config(args)
+        opts = SiteOptions(
+            role=role,
+            session=args.session,
+            zenoh=zenoh_options(args, "auto"),
+            clock=args.clock,
+            direct=args.direct,
+            out_dir=Path(args.out) if args.out else None,
+            peer_timeout_s=args.peer_timeout,
+            key=session_key(args),
+        )
+        return lambda: run_site(cfg, opts)
+
+    return run_process_main(f"telerehab-{role}", argv, build_parser(role), build)

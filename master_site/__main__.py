@@ -1,0 +1,15 @@
+"""`python -m master_site`: the master site as one process (see `--help`)."""
+
+from __future__ import annotations
+
+import sys
+
+from common.site import site_main
+
+
+def main(argv: list[str] | None = None) -> int:
+    return site_main("master", argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,374 @@
+"""The netem relay process: Zenoh in, the pure channel model, Zenoh out; nothing else.
+
+It subscribes to what each site sends (`m2s/tx`, `s2m/tx`) and republishes what the other
+site receives (`m2s/rx`, `s2m/rx`), forwarding payload and attachment bytes unchanged (it
+holds no session key). Impairments come from `netem.pair.ChannelPair`, the same seeded model
+the in-process engine uses.
+
+- realtime: each arriving message enters its channel at its arrival time (monotonic ns);
+  what is due at once is forwarded from the Zenoh callback, the rest by a timer loop that
+  sleeps to the next due time and spins its last 200 µs.
+- lockstep: the relay is the clock. For tick k it waits for both sites' tick-k states, pushes
+  them at t_k = k·dt, forwards what is due at t_k, then grants tick k to each site with the
+  running count of messages forwarded to it.
+
+Live reconfiguration and statistics are Zenoh queryables (`netem/config`, `netem/stats`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import queue
+import signal
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import zenoh
+
+from common.config import Config, config_to_dict
+from common.errors import NetemSpecError, ProtocolError, TransportError
+from common.metrics import write_metrics
+from common.protocol import Grant, Keys, MasterState, SlaveState, decode, encode
+from common.transport import PeerWatch, ZenohOptions, open_session, ready_line, wait_matching
+from netem.pair import DIRECTIONS, ChannelPair
+from netem.spec import parse_netem
+
+log = logging.getLogger(__name__)
+
+_SENDER = {"m2s": "master", "s2m": "slave"}
+_RECEIVER = {"m2s": "slave", "s2m": "master"}
+_RECORD = {"m2s": MasterState, "s2m": SlaveState}
+
+
+def _read_file(path: str) -> str:
+    return Path(path).read_text(encoding="utf-8")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class RelayOptions:
+    """How the relay runs."""
+
+    session: str = "default"
+    zenoh: ZenohOptions = field(default_factory=lambda: ZenohOptions(mode="router"))
+    clock: Literal["realtime", "lockstep"] = "realtime"
+    out_dir: Path | None = None
+    peer_timeout_s: float = 30.0
+    # realtime: how long to keep going after both sites have left [s]
+    linger_s: float = 0.5
+
+
+class Relay:
+    """One relay: both channels, the Zenoh entities and the loop of its clock."""
+
+    def __init__(self, cfg: Config, opts: RelayOptions, stop: threading.Event | None = None):
+        self.cfg = cfg
+        self.opts = opts
+        self.keys = Keys(opts.session)
+        self.pair = ChannelPair(
+            parse_netem(cfg.network.m2s, read_file=_read_file),
+            parse_netem(cfg.network.s2m, read_file=_read_file),
+            cfg.run.seed,
+        )
+        self.stop = stop or threading.Event()
+        self._lock = threading.Lock()
+        self._wake = threading.Condition(self._lock)
+        self._arrivals: queue.SimpleQueue[tuple[str, bytes, bytes | None]] = queue.SimpleQueue()
+        self._pubs: dict[str, zenoh.Publisher] = {}
+        self.forwarded = {d: 0 for d in DIRECTIONS}
+        self.foreign = {d: 0 for d in DIRECTIONS}
+        self.events: list[dict[str, Any]] = []
+        self.tick = 0
+        self._events_pub: zenoh.Publisher | None = None
+
+    # -- forwarding -------------------------------------------------------------------------
+
+    def _forward(self, direction: str, items: list[tuple[bytes, bytes | None]]) -> None:
+        pub = self._pubs[direction]
+        for payload, attachment in items:
+            if attachment is None:
+                pub.put(payload)
+            else:
+                pub.put(payload, attachment=attachment)
+        self.forwarded[direction] += len(items)
+
+    def _on_realtime(self, direction: str) -> Callable[[zenoh.Sample], None]:
+        def callback(sample: zenoh.Sample) -> None:
+            att = sample.attachment
+            payload = sample.payload.to_bytes()
+            with self._lock:
+                now = time.monotonic_ns()
+                self.pair.push(direction, payload, att.to_bytes() if att is not None else None, now)
+                due = self.pair.pop_due(direction, now)
+                self._forward(direction, due)
+                self._wake.notify()
+
+        return callback
+
+    def _on_lockstep(self, direction: str) -> Callable[[zenoh.Sample], None]:
+        def callback(sample: zenoh.Sample) -> None:
+            att = sample.attachment
+            self._arrivals.put(
+                (direction, sample.payload.to_bytes(), att.to_bytes() if att is not None else None)
+            )
+
+        return callback
+
+    # -- control ----------------------------------------------------------------------------
+
+    def settings(self) -> dict[str, Any]:
+        """The current netem settings per direction."""
+        return {d: self.pair.specs[d].to_text() for d in DIRECTIONS}
+
+    def stats(self) -> dict[str, Any]:
+        """Live statistics: per direction counters, latency and settings; the tick."""
+        with self._lock:
+            per_dir = self.pair.stats()
+            for d in DIRECTIONS:
+                per_dir[d]["forwarded"] = self.forwarded[d]
+                per_dir[d]["foreign"] = self.foreign[d]
+        return {
+            "session": self.opts.session,
+            "clock": self.opts.clock,
+            "tick": self.tick,
+            **per_dir,
+        }
+
+    def reconfigure(self, request: dict[str, Any]) -> dict[str, Any]:
+        """Apply {"m2s": SPEC, "s2m": SPEC} (either may be absent); all or nothing."""
+        unknown = set(request) - set(DIRECTIONS)
+        if unknown:
+            raise NetemSpecError(f"netem set: unknown direction(s) {sorted(unknown)}; use m2s, s2m")
+        specs = {d: parse_netem(str(text), read_file=_read_file) for d, text in request.items()}
+        with self._lock:
+            for d, spec in specs.items():
+                self.pair.reconfigure(d, spec)
+            event = {"tick": self.tick, "t_mono_ns": time.monotonic_ns(), **self.settings()}
+            self.events.append(event)
+        log.info("netem reconfigured at tick %d: %s", self.tick, self.settings())
+        if self._events_pub is not None:
+            self._events_pub.put(json.dumps({"role": "netem", "event": "reconfigured", **event}))
+        return self.settings()
+
+    def _on_config_query(self, query: zenoh.Query) -> None:
+        try:
+            payload = query.payload
+            if payload is not None and len(payload.to_bytes()) > 0:
+                request = json.loads(payload.to_bytes())
+                if not isinstance(request, dict):
+                    raise NetemSpecError(
+                        'netem set: expected a JSON object like {"m2s": "delay 50ms"}'
+                    )
+                reply = self.reconfigure(request)
+            else:
+                reply = self.settings()
+            query.reply(query.key_expr, json.dumps(reply))
+        except (NetemSpecError, ValueError) as exc:
+            query.reply_err(json.dumps({"error": str(exc)}))
+
+    def _on_stats_query(self, query: zenoh.Query) -> None:
+        query.reply(query.key_expr, json.dumps(self.stats()))
+
+    # -- the run ----------------------------------------------------------------------------
+
+    def run(self) -> dict[str, Any]:
+        """Serve the session until the run ends; returns (and writes) the relay's metrics."""
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, lambda *_: self.stop.set())
+        opts = self.opts
+        lockstep = opts.clock == "lockstep"
+        started = time.perf_counter()
+        error = None
+        session = open_session(opts.zenoh)
+        try:
+            block = zenoh.CongestionControl.BLOCK
+            self._pubs = {
+                "m2s": session.declare_publisher(self.keys.m2s_rx, congestion_control=block),
+                "s2m": session.declare_publisher(self.keys.s2m_rx, congestion_control=block),
+            }
+            self._events_pub = session.declare_publisher(self.keys.events)
+            grants = {}
+            if lockstep:
+                grants = {
+                    role: session.declare_publisher(self.keys.grant(role), congestion_control=block)
+                    for role in ("master", "slave")
+                }
+            on = self._on_lockstep if lockstep else self._on_realtime
+            session.declare_subscriber(self.keys.m2s_tx, on("m2s"))
+            session.declare_subscriber(self.keys.s2m_tx, on("s2m"))
+            session.declare_queryable(self.keys.netem_config, self._on_config_query)
+            session.declare_queryable(self.keys.netem_stats, self._on_stats_query)
+            watch = PeerWatch(session, self.keys.alive("*"))
+            token = session.liveliness().declare_token(self.keys.alive("netem"))
+            print(
+                ready_line(
+                    "netem",
+                    opts.session,
+                    clock=opts.clock,
+                    listen=",".join(opts.zenoh.listen) or "-",
+                    m2s=self.settings()["m2s"] or "none",
+                    s2m=self.settings()["s2m"] or "none",
+                ),
+                flush=True,
+            )
+            sites = [self.keys.alive("master"), self.keys.alive("slave")]
+            watch.wait(sites, opts.peer_timeout_s, "netem waiting for both sites")
+            wait_matching([*self._pubs.values(), *grants.values()], opts.peer_timeout_s, "netem")
+            try:
+                if lockstep:
+                    self._run_lockstep(grants)
+                else:
+                    self._run_realtime(watch, sites)
+            except TransportError as exc:
+                error = str(exc)
+                log.error("%s", exc)
+            token.undeclare()
+            watch.close()
+        finally:
+            session.close()
+        metrics = {
+            "schema": "telerehab.netem/1",
+            "role": "netem",
+            "session": opts.session,
+            "clock": opts.clock,
+            "ticks": self.tick,
+            "error": error,
+            "wall_s": time.perf_counter() - started,
+            "stats": self.stats(),
+            "events": self.events,
+            "config": config_to_dict(self.cfg),
+        }
+        if opts.out_dir is not None:
+            opts.out_dir.mkdir(parents=True, exist_ok=True)
+            write_metrics(opts.out_dir / "netem.json", metrics)
+        if error is not None and not self.stop.is_set():
+            raise TransportError(error)
+        return metrics
+
+    def _take_tick(self, k: int, timeout_s: float) -> None:
+        """Push both sites' tick-k states into their channels at t_k (others as they come)."""
+        now = k * self.cfg.run.dt_ns
+        have = {d: False for d in DIRECTIONS}
+        deadline = time.monotonic() + timeout_s
+        while not all(have.values()):
+            if self.stop.is_set():
+                raise TransportError("netem: stopped")
+            try:
+                direction, payload, att = self._arrivals.get(timeout=0.1)
+            except queue.Empty:
+                if time.monotonic() > deadline:
+                    missing = [_SENDER[d] for d, ok in have.items() if not ok]
+                    raise TransportError(
+                        f"netem: no tick-{k} state from {missing} within {timeout_s:g} s"
+                    ) from None
+                continue
+            with self._lock:
+                self.pair.push(direction, payload, att, now)
+            try:
+                msg = decode(payload, _RECORD[direction])
+            except ProtocolError:
+                self.foreign[direction] += 1
+                continue
+            if msg.seq == k:
+                have[direction] = True
+            elif msg.seq > k:
+                raise TransportError(
+                    f"netem: {_SENDER[direction]} sent tick {msg.seq} during tick {k}"
+                )
+
+    def _run_lockstep(self, grants: dict[str, zenoh.Publisher]) -> None:
+        dt_ns = self.cfg.run.dt_ns
+        timeout = self.opts.peer_timeout_s
+        delivered = {"master": 0, "slave": 0}
+        for k in range(self.cfg.run.n_ticks):
+            self._take_tick(k, timeout)
+            now = k * dt_ns
+            with self._lock:
+                self.tick = k
+                due = {d: self.pair.pop_due(d, now) for d in DIRECTIONS}
+                for d in DIRECTIONS:
+                    self._forward(d, due[d])
+                    delivered[_RECEIVER[d]] += len(due[d])
+            for role, pub in grants.items():
+                pub.put(encode(Grant(k, delivered[role])))
+        self.tick = self.cfg.run.n_ticks
+
+    def _run_realtime(self, watch: PeerWatch, sites: list[str]) -> None:
+        t0 = time.monotonic_ns()
+        dt_ns = self.cfg.run.dt_ns
+        gone_since: int | None = None
+        spin_ns = 200_000
+        while not self.stop.is_set():
+            with self._lock:
+                now = time.monotonic_ns()
+                for d in DIRECTIONS:
+                    due = self.pair.pop_due(d, now)
+                    if due:
+                        self._forward(d, due)
+                self.tick = (now - t0) // dt_ns
+                nxt = self.pair.next_due_ns()
+                wait_ns = 10_000_000 if nxt is None else nxt - now - spin_ns
+                if wait_ns > 0:
+                    self._wake.wait(timeout=min(wait_ns, 10_000_000) * 1e-9)
+            if nxt is not None:
+                while time.monotonic_ns() < nxt:
+                    pass
+            if all(not watch.alive(k) for k in sites):
+                gone_since = gone_since or time.monotonic_ns()
+                if time.monotonic_ns() - gone_since > self.opts.linger_s * 1e9:
+                    break
+            else:
+                gone_since = None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The relay's command line."""
+    from common.cli_common import add_config_args, add_run_args, add_zenoh_args
+
+    p = argparse.ArgumentParser(
+        prog="telerehab-netem",
+        description="The netem relay of a telerehab session: forwards master -> slave and "
+        "slave -> master samples through a seeded impairment model with tc netem's vocabulary.",
+        epilog='Example: telerehab-netem -l tcp/0.0.0.0:7447 --m2s "delay 50ms 5ms '
+        'distribution normal loss 2%%" --s2m "delay 80ms"',
+    )
+    add_config_args(p)
+    p.add_argument("--m2s", metavar="SPEC", help="master -> slave impairment (network.m2s)")
+    p.add_argument("--s2m", metavar="SPEC", help="slave -> master impairment (network.s2m)")
+    add_zenoh_args(p, "router")
+    add_run_args(p, site=False)
+    return p
+
+
+def relay_main(argv: list[str] | None = None) -> int:
+    """`python -m netem`."""
+    import dataclasses
+
+    from common.cli_common import resolve_config, run_process_main, zenoh_options
+
+    def build(args: argparse.Namespace) -> Callable[[], Any]:
+        cfg = resolve_config(args)
+        net = cfg.network
+        net = dataclasses.replace(
+            net,
+            m2s=args.m2s if args.m2s is not None else net.m2s,
+            s2m=args.s2m if args.s2m is not None else net.s2m,
+        )
+        cfg = dataclasses.replace(cfg, network=net)
+        opts = RelayOptions(
+            session=args.session,
+            zenoh=zenoh_options(args, "router"),
+            clock=args.clock,
+            out_dir=Path(args.out) if args.out else None,
+            peer_timeout_s=args.peer_timeout,
+        )
+        relay = Relay(cfg, opts)
+        return relay.run
+
+    return run_process_main("telerehab-netem", argv, build_parser(), build)
