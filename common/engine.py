@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from common.config import Config
-from common.metrics import compute_metrics, link_metrics
+from common.metrics import compute_metrics, link_metrics, percentiles_ms
 from common.plant import Arm
 from master_site.core import MasterCore
 from master_site.trajectory import Trajectory, make_trajectory
@@ -64,13 +64,13 @@ class RunResult:
             "m2s": link_metrics(
                 self.master.sent,
                 self.slave.inbox.counters(),
-                self.slave.inbox.latency_ms,
+                percentiles_ms(self.slave.inbox.latency_ms),
                 stats["m2s"],
             ),
             "s2m": link_metrics(
                 self.slave.sent,
                 self.master.inbox.counters(),
-                self.master.inbox.latency_ms,
+                percentiles_ms(self.master.inbox.latency_ms),
                 stats["s2m"],
             ),
         }

@@ -36,6 +36,7 @@ class HjiRbfController:
         "W",
         "_alpha",
         "_arm",
+        "_centre_terms",
         "_centres",
         "_cfg",
         "_eta",
@@ -48,7 +49,9 @@ class HjiRbfController:
         self._cfg = cfg
         self._arm = arm
         self._centres = tuple(float(c) for c in cfg.rbf_centres)
-        self._inv_2b2 = 1.0 / (2.0 * cfg.rbf_width * cfg.rbf_width)
+        self._inv_2b2 = k = 1.0 / (2.0 * cfg.rbf_width * cfg.rbf_width)
+        # per node (2 c_j k, 4 c_j² k), k = 1/(2b²): see `sigma`
+        self._centre_terms = tuple((2.0 * c * k, 4.0 * c * c * k) for c in self._centres)
         # 1/(2γ²) + 1/2: the HJI damping on x2 (eq. 14)
         self._gain = 1.0 / (2.0 * cfg.gamma * cfg.gamma) + 0.5
         self._rbf = cfg.rbf_enabled
@@ -58,13 +61,18 @@ class HjiRbfController:
         self.W: list[list[float]] = [[0.0] * n, [0.0] * n]
 
     def sigma(self, e1: float, e2: float, de1: float, de2: float) -> list[float]:
-        """Gaussian activations σ_j(ξ) of the RBF nodes."""
+        """Gaussian activations σ_j(ξ) of the RBF nodes.
+
+        Every centre is c_j·[1, 1, 1, 1], so ‖ξ - c_j·1‖² = ‖ξ‖² - 2 c_j Σξ + 4 c_j²: with
+        the per-node terms precomputed, a node costs one multiply, two subtractions and an
+        exp. The terms are of order c_j² ≤ 10, so the rounding error is that of the direct
+        sum of squares (a few 1e-16 relative in the exponent).
+        """
         k = self._inv_2b2
+        total = e1 + e2 + de1 + de2
+        sq = (e1 * e1 + e2 * e2 + de1 * de1 + de2 * de2) * k
         exp = math.exp
-        return [
-            exp(-((e1 - c) ** 2 + (e2 - c) ** 2 + (de1 - c) ** 2 + (de2 - c) ** 2) * k)
-            for c in self._centres
-        ]
+        return [exp(a * total - sq - b) for a, b in self._centre_terms]
 
     def law(
         self,
@@ -115,19 +123,20 @@ class HjiRbfController:
         """One discrete controller tick: evaluate the law with the current Ŵ, then advance Ŵ
         by one explicit Euler step of eq. 13 (the torque is held for the tick)."""
         tau1, tau2, u1, u2, ws1, ws2, sig, x21, x22 = self.law(q, qd, self.W)
-        norm = 0.0
+        norm0 = norm1 = 0.0
         if self._rbf:
             a = -dt * self._eta * x21
             b = -dt * self._eta * x22
+            # Ŵ += dt·Ŵ̇ in place, row by row, summing ‖Ŵ‖² on the way
             W0, W1 = self.W
-            W0 = [w + a * s for w, s in zip(W0, sig, strict=True)]
-            W1 = [w + b * s for w, s in zip(W1, sig, strict=True)]
-            self.W = [W0, W1]
-            for w in W0:
-                norm += w * w
-            for w in W1:
-                norm += w * w
-        return ControlOutput(tau1, tau2, u1, u2, ws1, ws2, math.sqrt(norm))
+            for j, s in enumerate(sig):
+                w = W0[j] + a * s
+                W0[j] = w
+                norm0 += w * w
+                w = W1[j] + b * s
+                W1[j] = w
+                norm1 += w * w
+        return ControlOutput(tau1, tau2, u1, u2, ws1, ws2, math.sqrt(norm0 + norm1))
 
     def weight_norm(self) -> float:
         """Frobenius norm ‖Ŵ‖."""
