@@ -1,48 +1,23 @@
-"""The `telerehab` command line: reproduce, run, sweep, config, netem, keygen."""
+"""The `telerehab` command line: reproduce, run, config, netem, keygen."""
 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import sys
+import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
-from common.errors import TelerehabError
+from common.cli_common import ENV_KEY, add_config_args, resolve_config
+from common.errors import ConfigError, TelerehabError, TransportError
 
 log = logging.getLogger("telerehab")
 
 
-def _add_config_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", metavar="FILE", help="TOML config file (defaults: the SPEC's)")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override one setting, e.g. --set master.gamma=0.1 (repeatable)",
-    )
-    p.add_argument(
-        "--duration", type=float, metavar="S", help="simulated duration [s] (run.duration_s)"
-    )
-    p.add_argument("--seed", type=int, metavar="N", help="seed of every random choice (run.seed)")
-
-
-def _resolved_config(args: argparse.Namespace):
-    from common.config import load_config
-
-    overrides = list(args.overrides)
-    if getattr(args, "duration", None) is not None:
-        overrides.append(f"run.duration_s={args.duration}")
-    if getattr(args, "seed", None) is not None:
-        overrides.append(f"run.seed={args.seed}")
-    return load_config(args.config, overrides)
-
-
 def _cmd_config_show(args: argparse.Namespace) -> int:
-    import json
-
     from common.config import config_to_dict, config_to_toml, load_config
 
     cfg = load_config(args.file, args.overrides)
@@ -53,18 +28,199 @@ def _cmd_config_show(args: argparse.Namespace) -> int:
     return 0
 
 
+def _with_network(cfg: Any, args: argparse.Namespace) -> Any:
+    """Apply --m2s / --s2m on top of the config's network section (validated here)."""
+    import dataclasses
+
+    from netem.spec import parse_netem
+
+    net = cfg.network
+    m2s = args.m2s if getattr(args, "m2s", None) is not None else net.m2s
+    s2m = args.s2m if getattr(args, "s2m", None) is not None else net.s2m
+    for text in (m2s, s2m):
+        parse_netem(text, read_file=lambda p: Path(p).read_text(encoding="utf-8"))
+    return dataclasses.replace(cfg, network=dataclasses.replace(net, m2s=m2s, s2m=s2m))
+
+
 def _cmd_reproduce(args: argparse.Namespace) -> int:
     from common.reproduce import reproduce
 
-    cfg = _resolved_config(args)
+    cfg = resolve_config(args)
     reproduce(
         cfg,
         Path(args.out),
         transport=args.transport,
         figures=not args.no_figures,
         ablation=not args.no_ablation,
+        session=args.session,
+        key_file=args.key_file,
     )
     return 0
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    from common.launcher import LaunchOptions, launch_run
+    from common.reproduce import print_network
+
+    cfg = _with_network(resolve_config(args), args)
+    opts = LaunchOptions(
+        out_dir=Path(args.out),
+        session=args.session,
+        clock=args.clock,
+        direct=args.direct,
+        key_file=args.key_file,
+        show_status=not args.quiet,
+        figures=not args.no_figures,
+    )
+    if args.direct and (cfg.network.m2s or cfg.network.s2m):
+        raise ConfigError("--direct runs without the relay: drop --m2s/--s2m (or network.*)")
+    metrics = launch_run(cfg, opts, {"command": "run"})
+    console = Console()
+    print_network(metrics, console)
+    timing = metrics["timing"]
+    miss = timing.get("deadline_miss_rate")
+    console.print(
+        f"wall {timing['wall_s']:.2f} s"
+        + (f", deadline misses {100 * miss:.3f} %" if miss is not None else "")
+        + f"; results in {args.out}/"
+    )
+    return 0
+
+
+def _zenoh_client(args: argparse.Namespace) -> Any:
+    from common.transport import ZenohOptions, open_session
+
+    if not args.connect:
+        raise ConfigError("give the relay's endpoint with -e/--connect, e.g. -e tcp/127.0.0.1:7447")
+    return open_session(
+        ZenohOptions(mode="client", connect=tuple(args.connect), connect_timeout_s=args.timeout)
+    )
+
+
+def _query(session: Any, key: str, payload: str | None, timeout_s: float) -> dict[str, Any]:
+    replies = list(session.get(key, payload=payload, timeout=timeout_s))
+    if not replies:
+        raise TransportError(f"no relay answered on {key} within {timeout_s:g} s")
+    reply = replies[0]
+    if reply.ok is not None:
+        return json.loads(reply.ok.payload.to_bytes())
+    err = json.loads(reply.err.payload.to_bytes())
+    raise ConfigError(err.get("error", str(err)))
+
+
+def _cmd_netem_set(args: argparse.Namespace) -> int:
+    from common.protocol import Keys
+
+    request = {d: getattr(args, d) for d in ("m2s", "s2m") if getattr(args, d) is not None}
+    if not request:
+        raise ConfigError("netem set: give --m2s SPEC and/or --s2m SPEC")
+    session = _zenoh_client(args)
+    try:
+        reply = _query(session, Keys(args.session).netem_config, json.dumps(request), args.timeout)
+    finally:
+        session.close()
+    print(json.dumps(reply, indent=2))
+    return 0
+
+
+def _cmd_netem_stats(args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    from common.protocol import Keys
+
+    key = Keys(args.session).netem_stats
+    session = _zenoh_client(args)
+    console = Console()
+    try:
+        while True:
+            stats = _query(session, key, None, args.timeout)
+            if args.json:
+                print(json.dumps(stats, indent=2))
+            else:
+                _print_netem_stats(stats, console)
+            if args.watch is None:
+                return 0
+            time.sleep(args.watch)
+    except KeyboardInterrupt:
+        return 0
+    finally:
+        session.close()
+
+
+def _print_netem_stats(stats: dict[str, Any], console: Any) -> None:
+    from rich.table import Table
+
+    table = Table(
+        title=f"netem relay, session {stats['session']} ({stats['clock']}, tick {stats['tick']})"
+    )
+    for col in ("dir", "netem", "sent", "delivered", "dropped", "in flight", "p50 ms", "p99 ms"):
+        table.add_column(col)
+    for d in ("m2s", "s2m"):
+        s = stats[d]
+        lat = s.get("latency_ms") or {}
+        fmt = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
+        table.add_row(
+            d,
+            s.get("netem") or "(none)",
+            str(s.get("sent")),
+            str(s.get("delivered")),
+            str(s.get("dropped")),
+            str(s.get("in_flight")),
+            fmt(lat.get("p50")),
+            fmt(lat.get("p99")),
+        )
+    console.print(table)
+
+
+def _cmd_router(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    from common.transport import ZenohOptions, open_session, ready_line
+
+    if not args.listen:
+        raise ConfigError(
+            "router: give at least one -l/--listen endpoint, e.g. -l tcp/0.0.0.0:7447"
+        )
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    opts = ZenohOptions(mode="router", listen=tuple(args.listen), connect=tuple(args.connect))
+    session = open_session(opts)
+    try:
+        print(ready_line("router", "-", listen=",".join(args.listen)), flush=True)
+        stop.wait(args.duration)
+    finally:
+        session.close()
+    return 0
+
+
+def _cmd_keygen(args: argparse.Namespace) -> int:
+    from common.auth import generate_key, write_key_file
+
+    if args.out:
+        write_key_file(args.out)
+        print(f"wrote a new session key to {args.out} (mode 600)", file=sys.stderr)
+    else:
+        print(generate_key())
+    return 0
+
+
+def _add_endpoint_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--session", default="default", metavar="NAME", help="session (default: %(default)s)"
+    )
+    p.add_argument(
+        "-e",
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="the relay's Zenoh endpoint, e.g. tcp/127.0.0.1:7447",
+    )
+    p.add_argument("--timeout", type=float, default=5.0, metavar="S", help="(default: %(default)s)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -79,26 +235,52 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser(
         "reproduce",
         help="the paper's zero-delay experiment: figures 3-11, metrics, traces",
-        description="Run the paper's zero-delay experiment and write metrics.json, "
-        "traces.parquet and figures/fig03..fig11 into --out.",
+        description="Run the paper's zero-delay experiment through the distributed stack "
+        "(master, relay and slave as three processes over Zenoh, in lockstep) and write "
+        "metrics.json, traces.parquet and figures/fig03..fig11 into --out.",
     )
-    _add_config_args(p)
+    add_config_args(p)
     p.add_argument(
         "--out", default="out/reproduce", metavar="DIR", help="output folder (default: %(default)s)"
     )
     p.add_argument(
         "--transport",
-        choices=("inproc",),
-        default="inproc",
-        help="inproc: one process, the same channel model as the relay",
+        choices=("zenoh", "inproc"),
+        default="zenoh",
+        help="zenoh: three processes in lockstep (default); inproc: one process, the same "
+        "channel model, bit-identical traces",
     )
+    p.add_argument("--session", default="reproduce", metavar="NAME", help=argparse.SUPPRESS)
+    p.add_argument("--key-file", metavar="FILE", help="authenticate messages with this key")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument(
-        "--no-ablation",
-        action="store_true",
-        help="skip the in-process RBF-off comparison run",
+        "--no-ablation", action="store_true", help="skip the in-process RBF-off comparison run"
     )
     p.set_defaults(func=_cmd_reproduce)
+
+    p = sub.add_parser(
+        "run",
+        help="start master, relay and slave locally and gather their outputs",
+        description="Start the three processes locally in one process group, show their "
+        "status, stop them all on exit or Ctrl-C, and merge their outputs into --out.",
+        epilog='Example: telerehab run --m2s "delay 50ms 5ms distribution normal loss 2%%" '
+        '--s2m "delay 80ms" --duration 10',
+    )
+    add_config_args(p)
+    p.add_argument("--m2s", metavar="SPEC", help="master -> slave impairment (tc netem words)")
+    p.add_argument("--s2m", metavar="SPEC", help="slave -> master impairment")
+    p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime")
+    p.add_argument("--direct", action="store_true", help="no relay: master and slave talk directly")
+    p.add_argument(
+        "--out", default="out/run", metavar="DIR", help="output folder (default: %(default)s)"
+    )
+    p.add_argument(
+        "--session", default="run", metavar="NAME", help="session (default: %(default)s)"
+    )
+    p.add_argument("--key-file", metavar="FILE", help=f"session key (or ${ENV_KEY})")
+    p.add_argument("--quiet", action="store_true", help="no live status table")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser("config", help="show the fully resolved configuration")
     csub = p.add_subparsers(dest="config_command", required=True, metavar="ACTION")
@@ -107,6 +289,36 @@ def build_parser() -> argparse.ArgumentParser:
     ps.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     ps.add_argument("--json", action="store_true", help="print JSON instead of TOML")
     ps.set_defaults(func=_cmd_config_show)
+
+    p = sub.add_parser("netem", help="reconfigure a running relay or read its statistics")
+    nsub = p.add_subparsers(dest="netem_command", required=True, metavar="ACTION")
+    pn = nsub.add_parser(
+        "set",
+        help="change the impairment of a running relay",
+        epilog='Example: telerehab netem set -e tcp/127.0.0.1:7447 --m2s "delay 80ms loss 5%%"',
+    )
+    _add_endpoint_args(pn)
+    pn.add_argument("--m2s", metavar="SPEC", help="new master -> slave impairment ('' for none)")
+    pn.add_argument("--s2m", metavar="SPEC", help="new slave -> master impairment")
+    pn.set_defaults(func=_cmd_netem_set)
+    pn = nsub.add_parser("stats", help="live statistics of a running relay")
+    _add_endpoint_args(pn)
+    pn.add_argument("--watch", type=float, metavar="S", help="repeat every S seconds")
+    pn.add_argument("--json", action="store_true", help="print JSON")
+    pn.set_defaults(func=_cmd_netem_stats)
+
+    p = sub.add_parser(
+        "router",
+        help="a bare Zenoh router (embedded, no zenohd needed) for sites and relays to meet at",
+    )
+    p.add_argument("-l", "--listen", action="append", default=[], metavar="ENDPOINT")
+    p.add_argument("-e", "--connect", action="append", default=[], metavar="ENDPOINT")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    p.set_defaults(func=_cmd_router)
+
+    p = sub.add_parser("keygen", help="make a pre-shared session key for message authentication")
+    p.add_argument("--out", metavar="FILE", help="write it to FILE (mode 600) instead of stdout")
+    p.set_defaults(func=_cmd_keygen)
     return parser
 
 

@@ -17,7 +17,7 @@ from typing import Any, NamedTuple
 
 import msgpack
 
-from common.errors import ProtocolError
+from common.errors import ConfigError, ProtocolError
 
 SCHEMA_VERSION = 1
 # payloads larger than this are dropped unread [bytes]
@@ -32,7 +32,7 @@ _SESSION_RE = re.compile(r"^[A-Za-z0-9_\-.]{1,64}$")
 def check_session(name: str) -> str:
     """A session name is one key-expression chunk: letters, digits, '_', '-', '.'."""
     if not _SESSION_RE.match(name) or name in (".", ".."):
-        raise ValueError(
+        raise ConfigError(
             f"session name {name!r} must be 1-64 characters of letters, digits, '_', '-' or '.'"
         )
     return name
@@ -169,12 +169,17 @@ class Grant(NamedTuple):
 _INT_MAX = 2**63 - 1
 
 
+def _type_name(value: Any) -> str:
+    """The type of a decoded value as a sender knows it (msgpack arrays decode as tuples)."""
+    return "list" if type(value) is tuple else type(value).__name__
+
+
 def _as_float(name: str, value: Any) -> float:
     if type(value) is float:
         return value
     if type(value) is int:
         return float(value)
-    raise ProtocolError("wrong_type", f"{name} must be a number, got {type(value).__name__}")
+    raise ProtocolError("wrong_type", f"{name} must be a number, got {_type_name(value)}")
 
 
 def _bad_number(name: str, value: float, limit: float, low: float) -> ProtocolError:
@@ -184,22 +189,18 @@ def _bad_number(name: str, value: float, limit: float, low: float) -> ProtocolEr
 
 
 def _pair(name: str, limit: float) -> Callable[[Any], Pair]:
-    """Two finite numbers, each of magnitude <= limit."""
+    """Two finite numbers, each of magnitude <= limit (a msgpack array, decoded as a tuple)."""
+    low = -limit
 
     def check(value: Any) -> Pair:
-        if type(value) is list and len(value) == 2:
+        if type(value) is tuple and len(value) == 2:
             a, b = value
-            if (
-                type(a) is float
-                and type(b) is float
-                and -limit <= a <= limit
-                and -limit <= b <= limit
-            ):
-                return a, b
+            if type(a) is float and type(b) is float and low <= a <= limit and low <= b <= limit:
+                return value
             a, b = _as_float(name, a), _as_float(name, b)
             for x in (a, b):
-                if not -limit <= x <= limit:
-                    raise _bad_number(name, x, limit, -limit)
+                if not low <= x <= limit:
+                    raise _bad_number(name, x, limit, low)
             return a, b
         raise ProtocolError("wrong_type", f"{name} must be a list of 2 numbers")
 
@@ -223,7 +224,7 @@ def _integer(name: str, low: int) -> Callable[[Any], int]:
             return value
         if type(value) is not int:
             raise ProtocolError(
-                "wrong_type", f"{name} must be an integer, got {type(value).__name__}"
+                "wrong_type", f"{name} must be an integer, got {_type_name(value)}"
             )
         raise ProtocolError("out_of_range", f"{name} = {value!r}")
 
@@ -278,9 +279,10 @@ _packer = msgpack.Packer(use_bin_type=True)
 
 
 def encode(msg: NamedTuple) -> bytes:
-    """One record as msgpack bytes."""
-    body: dict[str, Any] = {"v": SCHEMA_VERSION, "kind": _KIND_OF[type(msg)]}
-    body.update(zip(msg._fields, msg, strict=True))
+    """One record as msgpack bytes (pairs are tuples, which msgpack packs as arrays)."""
+    record = type(msg)
+    body: dict[str, Any] = {"v": SCHEMA_VERSION, "kind": _KIND_OF[record]}
+    body.update(zip(record._fields, msg, strict=True))
     return _packer.pack(body)
 
 
@@ -289,11 +291,12 @@ def decode(payload: bytes | bytearray | memoryview, expect: type | None = None) 
     if len(payload) > MAX_PAYLOAD_BYTES:
         raise ProtocolError("oversized", f"{len(payload)} bytes > {MAX_PAYLOAD_BYTES}")
     try:
-        body = msgpack.unpackb(payload, raw=False, strict_map_key=True, use_list=True)
+        # arrays as tuples: a valid pair is then already in its record form
+        body = msgpack.unpackb(payload, raw=False, strict_map_key=True, use_list=False)
     except (ValueError, msgpack.UnpackException, TypeError) as exc:
         raise ProtocolError("undecodable", type(exc).__name__) from None
     if type(body) is not dict:
-        raise ProtocolError("not_a_map", type(body).__name__)
+        raise ProtocolError("not_a_map", _type_name(body))
     version = body.get("v")
     if version != SCHEMA_VERSION or type(version) is not int:
         raise ProtocolError("bad_version", f"v = {version!r}, this build speaks {SCHEMA_VERSION}")
@@ -303,7 +306,7 @@ def decode(payload: bytes | bytearray | memoryview, expect: type | None = None) 
         want = _KIND_OF[expect] if expect is not None else "a known kind"
         raise ProtocolError("wrong_kind", f"kind = {kind!r}, expected {want}")
     try:
-        return record(*[check(body[name]) for name, check in _SCHEMAS[kind]])
+        return record._make([check(body[name]) for name, check in _SCHEMAS[kind]])
     except KeyError as exc:
         raise ProtocolError("missing_field", str(exc.args[0])) from None
 

@@ -33,24 +33,45 @@ def rbf_off_ablation(cfg: Config, with_rbf: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def print_network(metrics: dict[str, Any], console: Console) -> None:
+    """Per direction: sent, delivered, dropped, rejected, latency."""
+    table = Table(title="network")
+    for col in ("direction", "sent", "delivered", "dropped", "rejected", "p50 ms", "p99 ms"):
+        table.add_column(col, justify="right")
+    for d in ("m2s", "s2m"):
+        link = metrics["network"].get(d)
+        if link is None:
+            table.add_row(d, "-", "-", "-", "-", "-", "-")
+            continue
+        lat = link["latency_ms"]
+        fmt = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
+        table.add_row(
+            d,
+            str(link["sent"]),
+            str(link["delivered"]),
+            str(link["dropped"]),
+            str(sum(link["rejected"].values())),
+            fmt(lat["p50"]),
+            fmt(lat["p99"]),
+        )
+    console.print(table)
+
+
 def print_summary(metrics: dict[str, Any], out_dir: Path, console: Console | None = None) -> None:
     """The SPEC §5 checks as a table, and where the files are."""
     console = console or Console()
-    table = Table(title="SPEC §5: what the zero-delay reproduction must show", show_lines=False)
+    table = Table(title="SPEC §5: what the zero-delay reproduction must show")
     table.add_column("check")
     table.add_column("measured", justify="right")
     table.add_column("", justify="center")
     for what, measured, ok in spec_checks(metrics):
         table.add_row(what, measured, "[green]pass[/]" if ok else "[red]FAIL[/]")
     console.print(table)
-    timing = metrics["timing"]
+    run, timing = metrics["run"], metrics["timing"]
+    how = "three processes over Zenoh, lockstep" if run.get("transport") == "zenoh" else "in-process"
+    rtf = timing.get("real_time_factor")
     console.print(
-        f"transport {metrics['run'].get('transport')}, wall {timing['wall_s']:.2f} s"
-        + (
-            f", {timing['real_time_factor']:.1f}x real time"
-            if timing.get("real_time_factor")
-            else ""
-        )
+        f"{how}: wall {timing['wall_s']:.2f} s" + (f", {rtf:.1f}x real time" if rtf else "")
     )
     console.print(f"results in {out_dir}/: metrics.json, traces.parquet, figures/")
 
@@ -59,18 +80,39 @@ def reproduce(
     cfg: Config,
     out_dir: Path,
     *,
-    transport: str = "inproc",
+    transport: str = "zenoh",
     figures: bool = True,
     ablation: bool = True,
+    session: str = "reproduce",
+    key_file: str | None = None,
     console: Console | None = None,
 ) -> dict[str, Any]:
     """Run the experiment, write the output folder, print the checks; return the metrics."""
-    result = run_inproc(cfg)
-    metrics = result.metrics({"command": "reproduce"})
-    if ablation:
-        metrics["ablation"] = {"rbf_off": rbf_off_ablation(cfg, metrics["master"])}
-    write_outputs(
-        out_dir, metrics, result.master.trace.table(), result.slave.trace.table(), figures=figures
-    )
+    info = {"command": "reproduce"}
+    if transport == "inproc":
+        result = run_inproc(cfg)
+        metrics = result.metrics(info)
+        master, slave = result.master.trace.table(), result.slave.trace.table()
+        if ablation:
+            metrics["ablation"] = {"rbf_off": rbf_off_ablation(cfg, metrics["master"])}
+        write_outputs(out_dir, metrics, master, slave, figures=figures)
+    else:
+        from common.launcher import LaunchOptions, launch_run
+        from common.metrics import write_metrics
+        from common.results import read_metrics
+
+        opts = LaunchOptions(
+            out_dir=out_dir,
+            session=session,
+            clock="lockstep",
+            key_file=key_file,
+            figures=figures,
+        )
+        metrics = launch_run(cfg, opts, info)
+        if ablation:
+            metrics["ablation"] = {"rbf_off": rbf_off_ablation(cfg, metrics["master"])}
+            on_disk = read_metrics(out_dir)
+            on_disk["ablation"] = metrics["ablation"]
+            write_metrics(out_dir / "metrics.json", on_disk)
     print_summary(metrics, out_dir, console)
     return metrics

@@ -32,7 +32,7 @@ from common.auth import Signer, Verifier
 from common.clock import Pacer, TickTiming
 from common.config import Config, config_to_dict
 from common.engine import load_trajectory
-from common.errors import TransportError
+from common.errors import ProtocolError, TransportError
 from common.metrics import percentiles_ms, write_metrics
 from common.protocol import Grant, Keys, Start, decode, encode
 from common.tracefile import TraceFile
@@ -138,17 +138,24 @@ class Site:
         self.timing: TickTiming | None = None
         self._trace_file: TraceFile | None = None
         self._status_extra: dict[str, Any] = {}
+        self._lockstep: _Lockstep | None = None
 
     # -- Zenoh callbacks (Zenoh threads) -----------------------------------------------------
 
     def _on_data(self, sample: zenoh.Sample) -> None:
         att = sample.attachment
+        if self._lockstep is not None:
+            self._lockstep.on_data(
+                sample.payload.to_bytes(), att.to_bytes() if att is not None else None
+            )
+            return
         self._inbox.put(
             ("d", sample.payload.to_bytes(), att.to_bytes() if att is not None else None)
         )
 
     def _on_grant(self, sample: zenoh.Sample) -> None:
-        self._inbox.put(("g", sample.payload.to_bytes(), None))
+        if self._lockstep is not None:
+            self._lockstep.on_grant(sample.payload.to_bytes())
 
     def _on_start(self, sample: zenoh.Sample) -> None:
         self._inbox.put(("s", sample.payload.to_bytes(), None))
@@ -218,9 +225,11 @@ class Site:
                 self._out_key, congestion_control=zenoh.CongestionControl.BLOCK
             )
             status_pub = session.declare_publisher(self.keys.status(self.role))
-            session.declare_subscriber(self._in_key, self._on_data)
             lockstep = opts.clock == "lockstep"
             relay = not opts.direct
+            if lockstep:
+                self._lockstep = _Lockstep(self, out_pub, status_pub, n_ticks, relay)
+            session.declare_subscriber(self._in_key, self._on_data)
             if lockstep and relay:
                 session.declare_subscriber(self.keys.grant(self.role), self._on_grant)
             start_pub = None
@@ -251,8 +260,8 @@ class Site:
                 "%s: peers %s alive, %d ticks, clock %s", self.role, peers, n_ticks, opts.clock
             )
             try:
-                if lockstep:
-                    self._run_lockstep(out_pub, status_pub, n_ticks, relay)
+                if self._lockstep is not None:
+                    self._lockstep.run(self._stop.event, opts.peer_timeout_s)
                 else:
                     self._run_realtime(out_pub, status_pub, start_pub, n_ticks)
                 completed = self.core.k >= n_ticks
@@ -280,45 +289,6 @@ class Site:
 
     def _signal_name(self) -> str:
         return signal.Signals(self._stop.signal).name if self._stop.signal else "request"
-
-    def _run_lockstep(
-        self, out_pub: zenoh.Publisher, status_pub: zenoh.Publisher, n_ticks: int, relay: bool
-    ) -> None:
-        core = self.core
-        dt_ns = self.cfg.run.dt_ns
-        timeout = self.opts.peer_timeout_s
-        status_every, flush_every = self.opts.status_every, self.opts.flush_every
-        for k in range(n_ticks):
-            now = k * dt_ns
-            self._publish_state(out_pub, now)
-            if relay:
-                total = None
-                while total is None or self.received < total:
-                    kind, payload, att = self._next(timeout, f"grant for tick {k}")
-                    if kind == "d":
-                        core.receive(payload, now, att)
-                        self.received += 1
-                    elif kind == "g":
-                        grant = decode(payload, Grant)
-                        if grant.tick != k:
-                            raise TransportError(f"{self.role}: got grant {grant.tick} at tick {k}")
-                        total = grant.delivered
-            else:
-                # direct: a perfect link; the peer's tick-k state completes the tick
-                got_k = False
-                while not got_k:
-                    kind, payload, att = self._next(timeout, f"{self.peer} state of tick {k}")
-                    if kind != "d":
-                        continue
-                    core.receive(payload, now, att)
-                    self.received += 1
-                    latest = core.inbox.latest
-                    got_k = latest is not None and latest.seq >= k
-            core.step()
-            if (k + 1) % flush_every == 0:
-                self._flush_trace()
-            if (k + 1) % status_every == 0:
-                self._publish_status(status_pub)
 
     def _wait_start(self, start_pub: zenoh.Publisher | None, n_ticks: int) -> int:
         """Agree on tick 0: the master announces a wall-clock epoch, the slave adopts it.
@@ -427,6 +397,119 @@ class Site:
 
 class _Stopped(Exception):
     """The run was asked to stop (signal or caller)."""
+
+
+class _Lockstep:
+    """Lockstep ticks driven from the Zenoh callbacks, with no thread hand-off per tick.
+
+    Tick k: publish the state at t_k; then, via the relay, wait for the grant of tick k and
+    for as many delivered messages as it counts; direct, wait for the peer's tick-k state;
+    then step. Every message is applied at t_k = k·dt, as the in-process engine does. The
+    callbacks of both subscribers take one lock, so the core is never entered twice.
+    """
+
+    def __init__(
+        self,
+        site: Site,
+        out_pub: zenoh.Publisher,
+        status_pub: zenoh.Publisher,
+        n_ticks: int,
+        relay: bool,
+    ) -> None:
+        self.site = site
+        self.core = site.core
+        self.out_pub = out_pub
+        self.status_pub = status_pub
+        self.n_ticks = n_ticks
+        self.relay = relay
+        self.dt_ns = site.cfg.run.dt_ns
+        self.lock = threading.Lock()
+        self.done = threading.Event()
+        self.started = False
+        self.granted: int | None = None  # delivered count of the current tick's grant
+        self.error: str | None = None
+        self.last_progress = time.monotonic()
+        self._backlog: list[tuple[bytes, bytes | None]] = []
+        self._flush_every = site.opts.flush_every
+        self._status_every = site.opts.status_every
+
+    def on_data(self, payload: bytes, attachment: bytes | None) -> None:
+        with self.lock:
+            if self.done.is_set():
+                return
+            if not self.started:
+                self._backlog.append((payload, attachment))
+                return
+            self.core.receive(payload, self.core.k * self.dt_ns, attachment)
+            self.site.received += 1
+            self._advance()
+
+    def on_grant(self, payload: bytes) -> None:
+        with self.lock:
+            if self.done.is_set():
+                return
+            try:
+                grant = decode(payload, Grant)
+            except ProtocolError as exc:
+                self._fail(f"{self.site.role}: undecodable grant ({exc})")
+                return
+            if grant.tick != self.core.k:
+                self._fail(f"{self.site.role}: grant of tick {grant.tick} in tick {self.core.k}")
+                return
+            self.granted = grant.delivered
+            self._advance()
+
+    def _ready(self) -> bool:
+        if self.relay:
+            return self.granted is not None and self.site.received >= self.granted
+        latest = self.core.inbox.latest
+        return latest is not None and latest.seq >= self.core.k
+
+    def _advance(self) -> None:
+        """Step every tick that is complete (at most one per message, normally)."""
+        core, site = self.core, self.site
+        while self._ready():
+            core.step()
+            self.granted = None
+            self.last_progress = time.monotonic()
+            k = core.k
+            if k % self._flush_every == 0:
+                site._flush_trace()
+            if k % self._status_every == 0:
+                site._publish_status(self.status_pub)
+            if k >= self.n_ticks:
+                self.done.set()
+                return
+            site._publish_state(self.out_pub, k * self.dt_ns)
+
+    def _fail(self, message: str) -> None:
+        self.error = message
+        self.done.set()
+
+    def run(self, stop: threading.Event, timeout_s: float) -> None:
+        """Publish tick 0, then wait (signals stay responsive) until the last tick is done."""
+        with self.lock:
+            self.started = True
+            self.site._publish_state(self.out_pub, 0)
+            backlog, self._backlog = self._backlog, []
+            for payload, attachment in backlog:
+                self.core.receive(payload, 0, attachment)
+                self.site.received += 1
+            self._advance()
+        while not self.done.wait(0.1):
+            if stop.is_set():
+                with self.lock:
+                    self.done.set()
+                raise _Stopped
+            if time.monotonic() - self.last_progress > timeout_s:
+                with self.lock:
+                    self.done.set()
+                what = "grant" if self.relay else f"{self.site.peer} state"
+                raise TransportError(
+                    f"{self.site.role}: no {what} for tick {self.core.k} within {timeout_s:g} s"
+                )
+        if self.error is not None:
+            raise TransportError(self.error)
 
 
 def _write_timing(path: Path, timing: TickTiming) -> None:

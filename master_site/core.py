@@ -95,23 +95,30 @@ class MasterCore:
     def step(self) -> None:
         """Control law at t_k, one RK4 step to t_(k+1), one trace row."""
         q = self.state
+        q1, q2, w1, w2 = q
         qd = self._qd
-        t, dt = self.t, self.dt
-        out = self.controller.update(q, qd, dt)
-        Delta1, Delta2, d1, d2 = self.arm.uncertainty(*q)
+        dt = self.dt
+        t = self.k * dt
+        arm = self.arm
+        tau1, tau2, u1, u2, ws1, ws2, W_norm = self.controller.update(q, qd, dt)
+        Delta1, Delta2, d1, d2 = arm.uncertainty(q1, q2, w1, w2)
         x, y, dx, dy, ddx, ddy = self._ee
         fb = self.inbox.latest
         if fb is None:
-            fb_row = (math.nan, math.nan, math.nan, -1.0)
+            fe_x = fe_y = age_ms = math.nan
+            fb_seq = -1.0
         else:
-            fb_row = (fb.f_e_N[0], fb.f_e_N[1], (t - fb.t_sim_s) * 1e3, float(fb.seq))
+            fe_x, fe_y = fb.f_e_N
+            age_ms = (t - fb.t_sim_s) * 1e3
+            fb_seq = float(fb.seq)
         self.trace.append(
             (
-                t, q[0], q[1], q[2], q[3], qd[0], qd[1], qd[2], qd[3],
-                *out, Delta1, Delta2, d1, d2, x, y, dx, dy, ddx, ddy, *fb_row,
+                t, q1, q2, w1, w2, qd[0], qd[1], qd[2], qd[3],
+                tau1, tau2, u1, u2, ws1, ws2, W_norm, Delta1, Delta2, d1, d2,
+                x, y, dx, dy, ddx, ddy, fe_x, fe_y, age_ms, fb_seq,
             )
         )  # fmt: skip
-        self.state = self.arm.step(q, out.tau1, out.tau2, dt)
+        self.state = arm.step(q, tau1, tau2, dt)
         self.k += 1
         self._prev_dx = (dx, dy)
         self._qd = self.trajectory.sample(self.k * dt)

@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import queue
 import signal
 import threading
 import time
@@ -78,13 +77,19 @@ class Relay:
         self.stop = stop or threading.Event()
         self._lock = threading.Lock()
         self._wake = threading.Condition(self._lock)
-        self._arrivals: queue.SimpleQueue[tuple[str, bytes, bytes | None]] = queue.SimpleQueue()
         self._pubs: dict[str, zenoh.Publisher] = {}
         self.forwarded = {d: 0 for d in DIRECTIONS}
         self.foreign = {d: 0 for d in DIRECTIONS}
         self.events: list[dict[str, Any]] = []
         self.tick = 0
         self._events_pub: zenoh.Publisher | None = None
+        # lockstep state, guarded by _lock
+        self._have = {d: False for d in DIRECTIONS}
+        self._delivered = {"master": 0, "slave": 0}
+        self._grants: dict[str, zenoh.Publisher] = {}
+        self._done = threading.Event()
+        self._error: str | None = None
+        self._last_progress = time.monotonic()
 
     # -- forwarding -------------------------------------------------------------------------
 
@@ -111,13 +116,50 @@ class Relay:
         return callback
 
     def _on_lockstep(self, direction: str) -> Callable[[zenoh.Sample], None]:
+        """Lockstep runs in the Zenoh callbacks: the arrival that completes tick k pushes,
+        forwards and grants, with no thread hand-off on the critical path."""
+
         def callback(sample: zenoh.Sample) -> None:
             att = sample.attachment
-            self._arrivals.put(
-                (direction, sample.payload.to_bytes(), att.to_bytes() if att is not None else None)
-            )
+            payload = sample.payload.to_bytes()
+            with self._lock:
+                att_bytes = att.to_bytes() if att is not None else None
+                self._lockstep_arrival(direction, payload, att_bytes)
 
         return callback
+
+    def _lockstep_arrival(self, direction: str, payload: bytes, attachment: bytes | None) -> None:
+        if self._done.is_set():
+            return
+        k = self.tick
+        now = k * self.cfg.run.dt_ns
+        self.pair.push(direction, payload, attachment, now)
+        try:
+            msg = decode(payload, _RECORD[direction])
+        except ProtocolError:
+            self.foreign[direction] += 1  # not a site's state: traffic, but no tick
+            return
+        if msg.seq != k:
+            self._fail(f"netem: {_SENDER[direction]} sent tick {msg.seq} during tick {k}")
+            return
+        self._have[direction] = True
+        if not all(self._have.values()):
+            return
+        for d in DIRECTIONS:
+            due = self.pair.pop_due(d, now)
+            self._forward(d, due)
+            self._delivered[_RECEIVER[d]] += len(due)
+        self._have = {d: False for d in DIRECTIONS}
+        self._last_progress = time.monotonic()
+        self.tick = k + 1
+        for role, pub in self._grants.items():
+            pub.put(encode(Grant(k, self._delivered[role])))
+        if self.tick >= self.cfg.run.n_ticks:
+            self._done.set()
+
+    def _fail(self, message: str) -> None:
+        self._error = message
+        self._done.set()
 
     # -- control ----------------------------------------------------------------------------
 
@@ -193,9 +235,8 @@ class Relay:
                 "s2m": session.declare_publisher(self.keys.s2m_rx, congestion_control=block),
             }
             self._events_pub = session.declare_publisher(self.keys.events)
-            grants = {}
             if lockstep:
-                grants = {
+                self._grants = {
                     role: session.declare_publisher(self.keys.grant(role), congestion_control=block)
                     for role in ("master", "slave")
                 }
@@ -219,10 +260,12 @@ class Relay:
             )
             sites = [self.keys.alive("master"), self.keys.alive("slave")]
             watch.wait(sites, opts.peer_timeout_s, "netem waiting for both sites")
-            wait_matching([*self._pubs.values(), *grants.values()], opts.peer_timeout_s, "netem")
+            wait_matching(
+                [*self._pubs.values(), *self._grants.values()], opts.peer_timeout_s, "netem"
+            )
             try:
                 if lockstep:
-                    self._run_lockstep(grants)
+                    self._run_lockstep()
                 else:
                     self._run_realtime(watch, sites)
             except TransportError as exc:
@@ -251,53 +294,22 @@ class Relay:
             raise TransportError(error)
         return metrics
 
-    def _take_tick(self, k: int, timeout_s: float) -> None:
-        """Push both sites' tick-k states into their channels at t_k (others as they come)."""
-        now = k * self.cfg.run.dt_ns
-        have = {d: False for d in DIRECTIONS}
-        deadline = time.monotonic() + timeout_s
-        while not all(have.values()):
+    def _run_lockstep(self) -> None:
+        """Wait while the callbacks run the ticks; a silent site ends the run."""
+        timeout = self.opts.peer_timeout_s
+        self._last_progress = time.monotonic()
+        while not self._done.wait(0.1):
             if self.stop.is_set():
                 raise TransportError("netem: stopped")
-            try:
-                direction, payload, att = self._arrivals.get(timeout=0.1)
-            except queue.Empty:
-                if time.monotonic() > deadline:
-                    missing = [_SENDER[d] for d, ok in have.items() if not ok]
-                    raise TransportError(
-                        f"netem: no tick-{k} state from {missing} within {timeout_s:g} s"
-                    ) from None
-                continue
-            with self._lock:
-                self.pair.push(direction, payload, att, now)
-            try:
-                msg = decode(payload, _RECORD[direction])
-            except ProtocolError:
-                self.foreign[direction] += 1
-                continue
-            if msg.seq == k:
-                have[direction] = True
-            elif msg.seq > k:
+            if time.monotonic() - self._last_progress > timeout:
+                with self._lock:
+                    missing = [_SENDER[d] for d, ok in self._have.items() if not ok]
+                    self._done.set()
                 raise TransportError(
-                    f"netem: {_SENDER[direction]} sent tick {msg.seq} during tick {k}"
+                    f"netem: no tick-{self.tick} state from {missing} within {timeout:g} s"
                 )
-
-    def _run_lockstep(self, grants: dict[str, zenoh.Publisher]) -> None:
-        dt_ns = self.cfg.run.dt_ns
-        timeout = self.opts.peer_timeout_s
-        delivered = {"master": 0, "slave": 0}
-        for k in range(self.cfg.run.n_ticks):
-            self._take_tick(k, timeout)
-            now = k * dt_ns
-            with self._lock:
-                self.tick = k
-                due = {d: self.pair.pop_due(d, now) for d in DIRECTIONS}
-                for d in DIRECTIONS:
-                    self._forward(d, due[d])
-                    delivered[_RECEIVER[d]] += len(due[d])
-            for role, pub in grants.items():
-                pub.put(encode(Grant(k, delivered[role])))
-        self.tick = self.cfg.run.n_ticks
+        if self._error is not None:
+            raise TransportError(self._error)
 
     def _run_realtime(self, watch: PeerWatch, sites: list[str]) -> None:
         t0 = time.monotonic_ns()

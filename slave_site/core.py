@@ -46,6 +46,7 @@ class SlaveCore:
         self.patient = make_patient(cfg.patient, (x, y))
         self.impedance = AdaptiveImpedance(cfg.slave, self.dt)
         self.H_true = cfg.slave.H_true_kg
+        self._gamma_H = cfg.slave.gamma_H
         self.inbox = Inbox(MasterState)
         self.trace = TraceBuffer(SLAVE_COLUMNS)
         self.safety = "RUN"
@@ -81,7 +82,8 @@ class SlaveCore:
 
     def step(self) -> None:
         """Impedance law at t_k on the newest master sample, RK4 to t_(k+1), one trace row."""
-        t, dt = self.t, self.dt
+        dt = self.dt
+        t = self.k * dt
         m = self.inbox.latest
         if m is None:
             xM, yM, dxM, dyM, ddxM, ddyM = self._hold
@@ -91,25 +93,26 @@ class SlaveCore:
             master_seq, age_ms = float(m.seq), (t - m.t_sim_s) * 1e3
             if m.q_rad[1]:
                 self._elbow = math.copysign(1.0, m.q_rad[1])
-        x, y, dx, dy = self.state
+        state = self.state
+        x, y, dx, dy = state
         fx, fy = self._fe
         imp = self.impedance
-        H_hat = (imp.H_hat[0], imp.H_hat[1])  # Ĥ at t_k, before this tick's update
-        ax = imp.axis(0, xM, dxM, ddxM, x, dx, fx, dt)
-        ay = imp.axis(1, yM, dyM, ddyM, y, dy, fy, dt)
-        V = lyapunov(self.H_true, H_hat, (ax.s, ay.s), self.cfg.slave.gamma_H)
+        Hx, Hy = imp.H_hat  # Ĥ at t_k, before this tick's update
+        Ux, xm_x, dxm_x, _, _, s_x = imp.axis(0, xM, dxM, ddxM, x, dx, fx, dt)
+        Uy, xm_y, dxm_y, _, _, s_y = imp.axis(1, yM, dyM, ddyM, y, dy, fy, dt)
+        V = lyapunov(self.H_true, (Hx, Hy), (s_x, s_y), self._gamma_H)
+        q1, q2 = self._q
         self.trace.append(
             (
-                t, x, y, dx, dy, ax.x_m, ay.x_m, ax.dx_m, ay.dx_m,
-                xM, yM, dxM, dyM, fx, fy, *H_hat, ax.U, ay.U,
-                ax.s, ay.s, V, self._q[0], self._q[1],
+                t, x, y, dx, dy, xm_x, xm_y, dxm_x, dxm_y,
+                xM, yM, dxM, dyM, fx, fy, Hx, Hy, Ux, Uy,
+                s_x, s_y, V, q1, q2,
                 master_seq, age_ms, float(SAFETY_STATES.index(self.safety)),
             )
         )  # fmt: skip
-        self.state = step_end_effector(
-            self.state, (ax.U, ay.U), self.H_true, self.patient.force, t, dt
-        )
+        force = self.patient.force
+        self.state = state = step_end_effector(state, (Ux, Uy), self.H_true, force, t, dt)
         self.k += 1
-        self._x_ref = (ax.x_m, ay.x_m)
-        self._fe = self.patient.force(self.t, *self.state)
-        self._q = self.arm.ik(self.state[0], self.state[1], self._elbow)
+        self._x_ref = (xm_x, xm_y)
+        self._fe = force(self.k * dt, *state)
+        self._q = self.arm.ik(state[0], state[1], self._elbow)

@@ -55,11 +55,29 @@ class AxisOutput(NamedTuple):
 class AdaptiveImpedance:
     """Reference model state δ, δ̇ and estimate Ĥ per axis; `update` is one 1 kHz tick."""
 
-    __slots__ = ("H_hat", "_cfg", "_gam_zoh", "_gamma", "_lam", "_phi", "ddelta", "delta")
+    __slots__ = (
+        "H_hat",
+        "_gam_zoh",
+        "_gamma",
+        "_k_f",
+        "_lam",
+        "_lam_sq",
+        "_lambda2",
+        "_neg_lambda1",
+        "_phi",
+        "_two_lam",
+        "ddelta",
+        "delta",
+    )
 
     def __init__(self, cfg: SlaveConfig, dt: float) -> None:
-        self._cfg = cfg
-        self._lam = cfg.lambda_
+        # the gains as the law uses them, read once (products grouped as in `axis`)
+        self._lam = lam = cfg.lambda_
+        self._two_lam = 2.0 * lam
+        self._lam_sq = lam * lam
+        self._neg_lambda1 = -cfg.lambda1
+        self._lambda2 = cfg.lambda2
+        self._k_f = cfg.k_f
         self._gamma = cfg.gamma_H
         self._phi, self._gam_zoh = zoh_matrices(cfg.lambda1, cfg.lambda2, dt)
         self.H_hat = list(cfg.H_hat0_kg)
@@ -78,15 +96,13 @@ class AdaptiveImpedance:
         dt: float,
     ) -> AxisOutput:
         """Evaluate the law on axis i, then advance δ (exact ZOH in f_e) and Ĥ (Euler)."""
-        cfg = self._cfg
-        lam = self._lam
         d, dd = self.delta[i], self.ddelta[i]
-        u_ref = cfg.k_f * fe
-        dddelta = -cfg.lambda1 * dd - cfg.lambda2 * d + u_ref
+        u_ref = self._k_f * fe
+        dddelta = self._neg_lambda1 * dd - self._lambda2 * d + u_ref
         x_m, dx_m, ddx_m = xM + d, dxM + dd, ddxM + dddelta
         e, de = xs - x_m, dxs - dx_m
-        v = ddx_m - 2.0 * lam * de - lam * lam * e
-        s = de + lam * e
+        v = ddx_m - self._two_lam * de - self._lam_sq * e
+        s = de + self._lam * e
         H_hat = self.H_hat[i]
         U = H_hat * v - fe
         self.H_hat[i] = H_hat - dt * self._gamma * v * s
@@ -105,7 +121,8 @@ def lyapunov(
     for h, hh, si in zip(H_true, H_hat, s, strict=True):
         total += 0.5 * h * si * si
         if gamma_H > 0:
-            total += (hh - h) ** 2 / (2.0 * gamma_H)
+            err = hh - h
+            total += err * err / (2.0 * gamma_H)
     return total
 
 
@@ -121,19 +138,19 @@ def step_end_effector(
     x, y, vx, vy = state
     ux, uy = U
     hx, hy = 1.0 / H[0], 1.0 / H[1]
-
-    def acc(tt: float, x_: float, y_: float, vx_: float, vy_: float) -> tuple[float, float]:
-        fx, fy = patient_force(tt, x_, y_, vx_, vy_)
-        return (ux + fx) * hx, (uy + fy) * hy
-
+    # ẍ = (U + f_e) / H at each stage, written out: a helper would double the calls
     h = 0.5 * dt
-    a1x, a1y = acc(t, x, y, vx, vy)
+    fx, fy = patient_force(t, x, y, vx, vy)
+    a1x, a1y = (ux + fx) * hx, (uy + fy) * hy
     x2, y2, vx2, vy2 = x + h * vx, y + h * vy, vx + h * a1x, vy + h * a1y
-    a2x, a2y = acc(t + h, x2, y2, vx2, vy2)
+    fx, fy = patient_force(t + h, x2, y2, vx2, vy2)
+    a2x, a2y = (ux + fx) * hx, (uy + fy) * hy
     x3, y3, vx3, vy3 = x + h * vx2, y + h * vy2, vx + h * a2x, vy + h * a2y
-    a3x, a3y = acc(t + h, x3, y3, vx3, vy3)
+    fx, fy = patient_force(t + h, x3, y3, vx3, vy3)
+    a3x, a3y = (ux + fx) * hx, (uy + fy) * hy
     x4, y4, vx4, vy4 = x + dt * vx3, y + dt * vy3, vx + dt * a3x, vy + dt * a3y
-    a4x, a4y = acc(t + dt, x4, y4, vx4, vy4)
+    fx, fy = patient_force(t + dt, x4, y4, vx4, vy4)
+    a4x, a4y = (ux + fx) * hx, (uy + fy) * hy
     k = dt / 6.0
     return (
         x + k * (vx + 2.0 * vx2 + 2.0 * vx3 + vx4),

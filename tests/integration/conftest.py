@@ -1,0 +1,158 @@
+"""Multiprocess fixtures: start telerehab processes, wait for readiness, stop them by PID."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from common.transport import READY_PREFIX
+
+
+class Process:
+    """One child process with captured output; ready when it prints its readiness line."""
+
+    def __init__(self, name: str, args: list[str], *, prefix: list[str] | None = None) -> None:
+        self.name = name
+        self.args = args
+        self.lines: list[str] = []
+        self.ready = threading.Event()
+        self.popen = subprocess.Popen(
+            [*(prefix or []), sys.executable, *args],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            start_new_session=True,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        )
+        self._pump = threading.Thread(target=self._read, daemon=True)
+        self._pump.start()
+
+    def _read(self) -> None:
+        assert self.popen.stdout is not None
+        for line in self.popen.stdout:
+            self.lines.append(line.rstrip("\n"))
+            if line.startswith(READY_PREFIX):
+                self.ready.set()
+
+    @property
+    def output(self) -> str:
+        return "\n".join(self.lines)
+
+    def wait_ready(self, timeout_s: float = 30.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not self.ready.wait(0.05):
+            if self.popen.poll() is not None:
+                raise AssertionError(
+                    f"{self.name} exited ({self.popen.returncode}):\n{self.output}"
+                )
+            if time.monotonic() > deadline:
+                raise AssertionError(f"{self.name} not ready in {timeout_s} s:\n{self.output}")
+
+    def wait(self, timeout_s: float = 60.0) -> int:
+        try:
+            code = self.popen.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            self.kill()
+            raise AssertionError(f"{self.name} did not finish in {timeout_s} s:\n{self.output}")
+        self._pump.join(5)
+        return code
+
+    def signal(self, sig: int) -> None:
+        if self.popen.poll() is None:
+            os.killpg(self.popen.pid, sig)
+
+    def kill(self) -> None:
+        if self.popen.poll() is None:
+            try:
+                os.killpg(self.popen.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            self.popen.wait(10)
+
+
+class Processes:
+    """Starts processes for one test and ends every one of them afterwards."""
+
+    def __init__(self) -> None:
+        self.all: list[Process] = []
+
+    def start(self, name: str, module: str, *args: str, prefix: list[str] | None = None) -> Process:
+        proc = Process(name, ["-m", module, *args], prefix=prefix)
+        self.all.append(proc)
+        return proc
+
+    def close(self) -> None:
+        for proc in self.all:
+            proc.signal(signal.SIGTERM)
+        deadline = time.monotonic() + 10
+        for proc in self.all:
+            try:
+                proc.popen.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                proc.kill()
+
+
+@pytest.fixture
+def procs() -> Iterator[Processes]:
+    p = Processes()
+    try:
+        yield p
+    finally:
+        p.close()
+
+
+def common_args(session: str, out: Path, role: str, clock: str = "lockstep") -> list[str]:
+    """The arguments every process of a test run shares."""
+    return [
+        "--session", session, "--clock", clock, "--out", str(out / role),
+        "--peer-timeout", "20", "--log-level", "WARNING",
+    ]  # fmt: skip
+
+
+def run_three(
+    procs: Processes,
+    tmp: Path,
+    port: int,
+    *,
+    session: str = "t",
+    clock: str = "lockstep",
+    config_args: tuple[str, ...] = (),
+    relay_args: tuple[str, ...] = (),
+    timeout_s: float = 90.0,
+) -> dict[str, int]:
+    """Relay (listening), then master and slave (connecting); wait for all to finish."""
+    endpoint = f"tcp/127.0.0.1:{port}"
+    relay = procs.start(
+        "netem", "netem", "-l", endpoint, *common_args(session, tmp, "netem", clock),
+        *config_args, *relay_args,
+    )  # fmt: skip
+    relay.wait_ready()
+    sites = {
+        role: procs.start(
+            role,
+            f"{role}_site",
+            "-e",
+            endpoint,
+            *common_args(session, tmp, role, clock),
+            *config_args,
+        )  # fmt: skip
+        for role in ("master", "slave")
+    }
+    for p in sites.values():
+        p.wait_ready()
+    codes = {name: p.wait(timeout_s) for name, p in {**sites, "netem": relay}.items()}
+    for name, code in codes.items():
+        assert code == 0, f"{name} exited {code}:\n{procs_output(procs, name)}"
+    return codes
+
+
+def procs_output(procs: Processes, name: str) -> str:
+    return "\n".join(p.output for p in procs.all if p.name == name)

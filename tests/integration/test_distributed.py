@@ -1,0 +1,227 @@
+"""The three processes over real Zenoh on loopback: lockstep equals in-process, delay, loss,
+live reconfiguration, session isolation, realtime pacing, bad input on the command line."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from common.config import load_config
+from common.engine import run_inproc
+from tests.conftest import free_port
+from tests.integration.conftest import Processes, common_args, run_three
+
+pytestmark = pytest.mark.integration
+
+
+def site_table(out: Path, role: str) -> dict[str, np.ndarray]:
+    table = pq.read_table(out / role / f"{role}.parquet")
+    return {c: table.column(c).to_numpy() for c in table.column_names}
+
+
+def assert_same_as_inproc(out: Path, overrides: list[str]) -> None:
+    run = run_inproc(load_config(None, overrides))
+    for role, core in (("master", run.master), ("slave", run.slave)):
+        zenoh = site_table(out, role)
+        mine = np.column_stack([zenoh[c] for c in core.trace.columns])
+        assert mine.tobytes() == core.trace.array().tobytes(), f"{role} trace differs"
+
+
+def test_lockstep_over_zenoh_is_bit_identical_to_inproc(procs: Processes, tmp_path: Path) -> None:
+    overrides = ["run.duration_s=1.0"]
+    run_three(procs, tmp_path, free_port(), config_args=tuple(f"--set={o}" for o in overrides))
+    assert_same_as_inproc(tmp_path, overrides)
+
+
+def test_lockstep_with_impairments_is_bit_identical_to_inproc(
+    procs: Processes, tmp_path: Path
+) -> None:
+    overrides = [
+        "run.duration_s=1.0",
+        "run.seed=3",
+        "network.m2s=delay 20ms 5ms distribution normal loss 5% duplicate 2%",
+        "network.s2m=delay 10ms loss gemodel 2% 30%",
+    ]
+    run_three(procs, tmp_path, free_port(), config_args=tuple(f"--set={o}" for o in overrides))
+    assert_same_as_inproc(tmp_path, overrides)
+
+
+def test_50ms_delay_makes_the_slave_lag_by_50ms(procs: Processes, tmp_path: Path) -> None:
+    run_three(
+        procs, tmp_path, free_port(),
+        config_args=("--duration", "1.0"), relay_args=("--m2s", "delay 50ms"),
+    )  # fmt: skip
+    s, m = site_table(tmp_path, "slave"), site_table(tmp_path, "master")
+    arrived = s["master_seq"] >= 0
+    first = int(np.argmax(arrived))
+    assert abs(first - 50) <= 1  # the first sample arrives 50 ticks in
+    lag_ms = s["t_s"][arrived] * 1e3 - m["t_s"][s["master_seq"][arrived].astype(int)] * 1e3
+    assert np.all(np.abs(lag_ms - 50.0) <= 1.0)
+    # and what the slave applied is the master's trajectory 50 ms before
+    assert np.allclose(s["xM_x_m"][first:], m["x_m"][: len(m["x_m"]) - first])
+
+
+def test_10_percent_loss_delivers_90_percent(procs: Processes, tmp_path: Path) -> None:
+    run_three(
+        procs, tmp_path, free_port(),
+        config_args=("--duration", "2.0", "--seed", "11"), relay_args=("--m2s", "loss 10%"),
+    )  # fmt: skip
+    master = json.loads((tmp_path / "master" / "master.json").read_text())
+    slave = json.loads((tmp_path / "slave" / "slave.json").read_text())
+    netem = json.loads((tmp_path / "netem" / "netem.json").read_text())
+    sent, delivered = master["sent"], slave["inbox"]["arrived"]
+    fraction = delivered / sent
+    sigma = np.sqrt(0.9 * 0.1 / sent)
+    assert abs(fraction - 0.9) < 3 * sigma
+    assert netem["stats"]["m2s"]["dropped"] == sent - delivered
+
+
+def test_live_reconfiguration_takes_effect(procs: Processes, tmp_path: Path) -> None:
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    relay = procs.start("netem", "netem", "-l", endpoint, *common_args("live", tmp_path, "netem"),
+                        "--duration", "4")  # fmt: skip
+    relay.wait_ready()
+    sites = [
+        procs.start(
+            r, f"{r}_site", "-e", endpoint, *common_args("live", tmp_path, r), "--duration", "4"
+        )  # fmt: skip
+        for r in ("master", "slave")
+    ]
+    for p in sites:
+        p.wait_ready()
+    # reconfigure while it runs; the relay applies it at the tick it is at
+    cmd = [sys.executable, "-m", "common.cli", "netem", "set", "--session", "live", "-e", endpoint,
+           "--m2s", "delay 30ms"]  # fmt: skip
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=30)
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["m2s"] == "delay 30ms"
+    stats = subprocess.run(
+        [sys.executable, "-m", "common.cli", "netem", "stats", "--session", "live", "-e", endpoint,
+         "--json"], capture_output=True, text=True, timeout=30,
+    )  # fmt: skip
+    assert stats.returncode == 0, stats.stderr
+    assert json.loads(stats.stdout)["m2s"]["netem"] == "delay 30ms"
+    for p in [*sites, relay]:
+        assert p.wait(90) == 0, p.output
+    events = json.loads((tmp_path / "netem" / "netem.json").read_text())["events"]
+    assert len(events) == 1
+    tick = events[0]["tick"]
+    s = site_table(tmp_path, "slave")
+    age = s["master_age_ms"]
+    assert np.all(age[:tick] == 0.0)  # a perfect link before
+    assert np.allclose(age[tick + 31 :], 30.0)  # 30 ms late once the first delayed one is in
+
+
+def test_bad_live_reconfiguration_is_refused_with_the_reason(
+    procs: Processes, tmp_path: Path
+) -> None:
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    relay = procs.start("netem", "netem", "-l", endpoint, *common_args("bad", tmp_path, "netem"))
+    relay.wait_ready()
+    cmd = [sys.executable, "-m", "common.cli", "netem", "set", "--session", "bad", "-e", endpoint,
+           "--m2s", "delay fast"]  # fmt: skip
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=30)
+    assert out.returncode == 2
+    assert "delay" in out.stderr and "fast" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_two_sessions_on_one_network_do_not_see_each_other(
+    procs: Processes, tmp_path: Path
+) -> None:
+    """Pair A and pair B share one Zenoh network (one router); each stays its own run."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    router = procs.start("router", "common.cli", "router", "-l", endpoint, "--duration", "120")
+    router.wait_ready()
+    configs = {
+        "pairA": ["run.duration_s=1.0"],
+        "pairB": ["run.duration_s=1.0", "trajectory.amplitude_rad=[0.5, 0.8]", "run.seed=5",
+                  "network.m2s=delay 3ms"],
+    }  # fmt: skip
+    relays, sites = [], []
+    for session, overrides in configs.items():
+        sets = [f"--set={o}" for o in overrides]
+        out = tmp_path / session
+        relays.append(procs.start(f"netem-{session}", "netem", "-e", endpoint,
+                                  *common_args(session, out, "netem"), *sets))  # fmt: skip
+        relays[-1].wait_ready()
+        for role in ("master", "slave"):
+            sites.append(procs.start(f"{role}-{session}", f"{role}_site", "-e", endpoint,
+                                     *common_args(session, out, role), *sets))  # fmt: skip
+    for p in [*sites, *relays]:
+        assert p.wait(90) == 0, p.output
+    for session, overrides in configs.items():
+        assert_same_as_inproc(tmp_path / session, overrides)
+        slave = json.loads((tmp_path / session / "slave" / "slave.json").read_text())
+        alone = run_inproc(load_config(None, overrides)).slave.inbox
+        assert slave["inbox"]["rejected"] == {}  # nothing foreign arrived
+        assert slave["inbox"]["arrived"] == alone.arrived
+
+
+def test_realtime_run_paces_at_1_kHz_and_reports_timing(procs: Processes, tmp_path: Path) -> None:
+    run_three(procs, tmp_path, free_port(), clock="realtime", config_args=("--duration", "1.0"))
+    for role in ("master", "slave"):
+        site = json.loads((tmp_path / role / f"{role}.json").read_text())
+        timing = site["timing"]
+        assert site["ticks"] == 1000 and site["completed"]
+        assert timing["ticks"] == 1000
+        assert 0.0 <= timing["deadline_miss_rate"] <= 1.0
+        assert timing["period_jitter_us"]["p50"] < 1000
+        # 1000 ticks of 1 ms take about a second of wall time, not less
+        assert timing["wall_s"] >= 0.99
+    slave = site_table(tmp_path, "slave")
+    assert (slave["master_seq"] >= 0).mean() > 0.95  # the master's samples flow
+
+
+def test_direct_lockstep_without_relay_is_bit_identical(procs: Processes, tmp_path: Path) -> None:
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    slave = procs.start("slave", "slave_site", "-l", endpoint, "--direct",
+                        *common_args("d", tmp_path, "slave"), "--duration", "1")  # fmt: skip
+    slave.wait_ready()
+    master = procs.start("master", "master_site", "-e", endpoint, "--direct",
+                         *common_args("d", tmp_path, "master"), "--duration", "1")  # fmt: skip
+    assert master.wait(60) == 0, master.output
+    assert slave.wait(60) == 0, slave.output
+    assert_same_as_inproc(tmp_path, ["run.duration_s=1.0"])
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["netem", "--m2s", "delay fast"], "delay"),
+        (["master_site", "--set", "master.gama=1"], "unknown config key 'master.gama'"),
+        (["slave_site", "--session", "a/b"], "session name"),
+        (["netem", "-l", "tcp/127.0.0.1:notaport"], "cannot open a Zenoh session"),
+    ],
+    ids=["bad-netem-spec", "bad-config-key", "bad-session", "bad-endpoint"],
+)
+def test_bad_process_input_is_one_clear_line(args: list[str], message: str) -> None:
+    out = subprocess.run(
+        [sys.executable, "-m", *args, "--peer-timeout", "1"],
+        capture_output=True, text=True, timeout=30,
+    )  # fmt: skip
+    assert out.returncode == 2, out.stderr
+    assert message in out.stderr
+    assert "Traceback" not in out.stderr
+
+
+def test_process_waits_for_its_peers_then_gives_up_clearly(tmp_path: Path) -> None:
+    start = time.monotonic()
+    out = subprocess.run(
+        [sys.executable, "-m", "master_site", "-l", f"tcp/127.0.0.1:{free_port()}", "--direct",
+         "--peer-timeout", "1.5", "--clock", "lockstep"],
+        capture_output=True, text=True, timeout=30,
+    )  # fmt: skip
+    assert out.returncode == 2
+    assert "waiting for its peers" in out.stderr
+    assert time.monotonic() - start < 20
