@@ -68,7 +68,8 @@ def print_summary(metrics: dict[str, Any], out_dir: Path, console: Console | Non
         table.add_row(what, measured, "[green]pass[/]" if ok else "[red]FAIL[/]")
     console.print(table)
     run, timing = metrics["run"], metrics["timing"]
-    how = "three processes over Zenoh, lockstep" if run.get("transport") == "zenoh" else "in-process"
+    zenoh = run.get("transport") == "zenoh"
+    how = "three processes over Zenoh, lockstep" if zenoh else "in-process"
     rtf = timing.get("real_time_factor")
     console.print(
         f"{how}: wall {timing['wall_s']:.2f} s" + (f", {rtf:.1f}x real time" if rtf else "")

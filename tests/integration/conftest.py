@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -61,7 +62,9 @@ class Process:
             code = self.popen.wait(timeout_s)
         except subprocess.TimeoutExpired:
             self.kill()
-            raise AssertionError(f"{self.name} did not finish in {timeout_s} s:\n{self.output}")
+            raise AssertionError(
+                f"{self.name} did not finish in {timeout_s} s:\n{self.output}"
+            ) from None
         self._pump.join(5)
         return code
 
@@ -71,10 +74,8 @@ class Process:
 
     def kill(self) -> None:
         if self.popen.poll() is None:
-            try:
+            with contextlib.suppress(ProcessLookupError):
                 os.killpg(self.popen.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
             self.popen.wait(10)
 
 
@@ -112,9 +113,17 @@ def procs() -> Iterator[Processes]:
 def common_args(session: str, out: Path, role: str, clock: str = "lockstep") -> list[str]:
     """The arguments every process of a test run shares."""
     return [
-        "--session", session, "--clock", clock, "--out", str(out / role),
-        "--peer-timeout", "20", "--log-level", "WARNING",
-    ]  # fmt: skip
+        "--session",
+        session,
+        "--clock",
+        clock,
+        "--out",
+        str(out / role),
+        "--peer-timeout",
+        "20",
+        "--log-level",
+        "WARNING",
+    ]
 
 
 def run_three(
@@ -131,9 +140,14 @@ def run_three(
     """Relay (listening), then master and slave (connecting); wait for all to finish."""
     endpoint = f"tcp/127.0.0.1:{port}"
     relay = procs.start(
-        "netem", "netem", "-l", endpoint, *common_args(session, tmp, "netem", clock),
-        *config_args, *relay_args,
-    )  # fmt: skip
+        "netem",
+        "netem",
+        "-l",
+        endpoint,
+        *common_args(session, tmp, "netem", clock),
+        *config_args,
+        *relay_args,
+    )
     relay.wait_ready()
     sites = {
         role: procs.start(
@@ -143,7 +157,7 @@ def run_three(
             endpoint,
             *common_args(session, tmp, role, clock),
             *config_args,
-        )  # fmt: skip
+        )
         for role in ("master", "slave")
     }
     for p in sites.values():

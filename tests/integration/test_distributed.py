@@ -55,9 +55,12 @@ def test_lockstep_with_impairments_is_bit_identical_to_inproc(
 
 def test_50ms_delay_makes_the_slave_lag_by_50ms(procs: Processes, tmp_path: Path) -> None:
     run_three(
-        procs, tmp_path, free_port(),
-        config_args=("--duration", "1.0"), relay_args=("--m2s", "delay 50ms"),
-    )  # fmt: skip
+        procs,
+        tmp_path,
+        free_port(),
+        config_args=("--duration", "1.0"),
+        relay_args=("--m2s", "delay 50ms"),
+    )
     s, m = site_table(tmp_path, "slave"), site_table(tmp_path, "master")
     arrived = s["master_seq"] >= 0
     first = int(np.argmax(arrived))
@@ -70,9 +73,12 @@ def test_50ms_delay_makes_the_slave_lag_by_50ms(procs: Processes, tmp_path: Path
 
 def test_10_percent_loss_delivers_90_percent(procs: Processes, tmp_path: Path) -> None:
     run_three(
-        procs, tmp_path, free_port(),
-        config_args=("--duration", "2.0", "--seed", "11"), relay_args=("--m2s", "loss 10%"),
-    )  # fmt: skip
+        procs,
+        tmp_path,
+        free_port(),
+        config_args=("--duration", "2.0", "--seed", "11"),
+        relay_args=("--m2s", "loss 10%"),
+    )
     master = json.loads((tmp_path / "master" / "master.json").read_text())
     slave = json.loads((tmp_path / "slave" / "slave.json").read_text())
     netem = json.loads((tmp_path / "netem" / "netem.json").read_text())
@@ -86,27 +92,52 @@ def test_10_percent_loss_delivers_90_percent(procs: Processes, tmp_path: Path) -
 def test_live_reconfiguration_takes_effect(procs: Processes, tmp_path: Path) -> None:
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    relay = procs.start("netem", "netem", "-l", endpoint, *common_args("live", tmp_path, "netem"),
-                        "--duration", "4")  # fmt: skip
+    relay = procs.start(
+        "netem", "netem", "-l", endpoint, *common_args("live", tmp_path, "netem"), "--duration", "4"
+    )
     relay.wait_ready()
     sites = [
         procs.start(
             r, f"{r}_site", "-e", endpoint, *common_args("live", tmp_path, r), "--duration", "4"
-        )  # fmt: skip
+        )
         for r in ("master", "slave")
     ]
     for p in sites:
         p.wait_ready()
     # reconfigure while it runs; the relay applies it at the tick it is at
-    cmd = [sys.executable, "-m", "common.cli", "netem", "set", "--session", "live", "-e", endpoint,
-           "--m2s", "delay 30ms"]  # fmt: skip
+    cmd = [
+        sys.executable,
+        "-m",
+        "common.cli",
+        "netem",
+        "set",
+        "--session",
+        "live",
+        "-e",
+        endpoint,
+        "--m2s",
+        "delay 30ms",
+    ]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=30)
     assert out.returncode == 0, out.stderr
     assert json.loads(out.stdout)["m2s"] == "delay 30ms"
     stats = subprocess.run(
-        [sys.executable, "-m", "common.cli", "netem", "stats", "--session", "live", "-e", endpoint,
-         "--json"], capture_output=True, text=True, timeout=30,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "common.cli",
+            "netem",
+            "stats",
+            "--session",
+            "live",
+            "-e",
+            endpoint,
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
     assert stats.returncode == 0, stats.stderr
     assert json.loads(stats.stdout)["m2s"]["netem"] == "delay 30ms"
     for p in [*sites, relay]:
@@ -127,8 +158,19 @@ def test_bad_live_reconfiguration_is_refused_with_the_reason(
     endpoint = f"tcp/127.0.0.1:{port}"
     relay = procs.start("netem", "netem", "-l", endpoint, *common_args("bad", tmp_path, "netem"))
     relay.wait_ready()
-    cmd = [sys.executable, "-m", "common.cli", "netem", "set", "--session", "bad", "-e", endpoint,
-           "--m2s", "delay fast"]  # fmt: skip
+    cmd = [
+        sys.executable,
+        "-m",
+        "common.cli",
+        "netem",
+        "set",
+        "--session",
+        "bad",
+        "-e",
+        endpoint,
+        "--m2s",
+        "delay fast",
+    ]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=30)
     assert out.returncode == 2
     assert "delay" in out.stderr and "fast" in out.stderr and "Traceback" not in out.stderr
@@ -144,19 +186,39 @@ def test_two_sessions_on_one_network_do_not_see_each_other(
     router.wait_ready()
     configs = {
         "pairA": ["run.duration_s=1.0"],
-        "pairB": ["run.duration_s=1.0", "trajectory.amplitude_rad=[0.5, 0.8]", "run.seed=5",
-                  "network.m2s=delay 3ms"],
-    }  # fmt: skip
+        "pairB": [
+            "run.duration_s=1.0",
+            "trajectory.amplitude_rad=[0.5, 0.8]",
+            "run.seed=5",
+            "network.m2s=delay 3ms",
+        ],
+    }
     relays, sites = [], []
     for session, overrides in configs.items():
         sets = [f"--set={o}" for o in overrides]
         out = tmp_path / session
-        relays.append(procs.start(f"netem-{session}", "netem", "-e", endpoint,
-                                  *common_args(session, out, "netem"), *sets))  # fmt: skip
+        relays.append(
+            procs.start(
+                f"netem-{session}",
+                "netem",
+                "-e",
+                endpoint,
+                *common_args(session, out, "netem"),
+                *sets,
+            )
+        )
         relays[-1].wait_ready()
         for role in ("master", "slave"):
-            sites.append(procs.start(f"{role}-{session}", f"{role}_site", "-e", endpoint,
-                                     *common_args(session, out, role), *sets))  # fmt: skip
+            sites.append(
+                procs.start(
+                    f"{role}-{session}",
+                    f"{role}_site",
+                    "-e",
+                    endpoint,
+                    *common_args(session, out, role),
+                    *sets,
+                )
+            )
     for p in [*sites, *relays]:
         assert p.wait(90) == 0, p.output
     for session, overrides in configs.items():
@@ -185,11 +247,27 @@ def test_realtime_run_paces_at_1_kHz_and_reports_timing(procs: Processes, tmp_pa
 def test_direct_lockstep_without_relay_is_bit_identical(procs: Processes, tmp_path: Path) -> None:
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    slave = procs.start("slave", "slave_site", "-l", endpoint, "--direct",
-                        *common_args("d", tmp_path, "slave"), "--duration", "1")  # fmt: skip
+    slave = procs.start(
+        "slave",
+        "slave_site",
+        "-l",
+        endpoint,
+        "--direct",
+        *common_args("d", tmp_path, "slave"),
+        "--duration",
+        "1",
+    )
     slave.wait_ready()
-    master = procs.start("master", "master_site", "-e", endpoint, "--direct",
-                         *common_args("d", tmp_path, "master"), "--duration", "1")  # fmt: skip
+    master = procs.start(
+        "master",
+        "master_site",
+        "-e",
+        endpoint,
+        "--direct",
+        *common_args("d", tmp_path, "master"),
+        "--duration",
+        "1",
+    )
     assert master.wait(60) == 0, master.output
     assert slave.wait(60) == 0, slave.output
     assert_same_as_inproc(tmp_path, ["run.duration_s=1.0"])
@@ -208,8 +286,10 @@ def test_direct_lockstep_without_relay_is_bit_identical(procs: Processes, tmp_pa
 def test_bad_process_input_is_one_clear_line(args: list[str], message: str) -> None:
     out = subprocess.run(
         [sys.executable, "-m", *args, "--peer-timeout", "1"],
-        capture_output=True, text=True, timeout=30,
-    )  # fmt: skip
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
     assert out.returncode == 2, out.stderr
     assert message in out.stderr
     assert "Traceback" not in out.stderr
@@ -218,10 +298,22 @@ def test_bad_process_input_is_one_clear_line(args: list[str], message: str) -> N
 def test_process_waits_for_its_peers_then_gives_up_clearly(tmp_path: Path) -> None:
     start = time.monotonic()
     out = subprocess.run(
-        [sys.executable, "-m", "master_site", "-l", f"tcp/127.0.0.1:{free_port()}", "--direct",
-         "--peer-timeout", "1.5", "--clock", "lockstep"],
-        capture_output=True, text=True, timeout=30,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "master_site",
+            "-l",
+            f"tcp/127.0.0.1:{free_port()}",
+            "--direct",
+            "--peer-timeout",
+            "1.5",
+            "--clock",
+            "lockstep",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
     assert out.returncode == 2
     assert "waiting for its peers" in out.stderr
     assert time.monotonic() - start < 20
