@@ -8,7 +8,8 @@ Two measurements, each against a baseline taken in the same run:
    `pump()` per tick); the difference in µs per tick is the logging cost, and the longest
    single call is the burst a real-time tick has to absorb;
 2. paced at 1 kHz to absolute deadlines (sleep then spin, as the sites pace): the
-   deadline-miss rate with logging off, synchronous and deferred.
+   deadline-miss rate with logging off, synchronous and deferred, the three modes
+   interleaved in 0.5 s segments so that they share the machine's scheduling noise.
 Everything is saved to a temporary .rrd that is deleted afterwards (--keep keeps it).
 """
 
@@ -115,29 +116,43 @@ def free_running(mode: str, ticks: int, batch: int, rrd: Path) -> dict[str, floa
     }
 
 
-def paced(mode: str, seconds: float, batch: int, rrd: Path) -> dict[str, float]:
-    ticks = int(seconds / DT_S)
-    master, slave = synthetic_rows(ticks)
-    logger = _make_logger(mode, rrd)
-    loop = Loop(logger, mode, batch)
+def paced(seconds: float, batch: int, tmp: Path, segment_s: float = 0.5) -> dict[str, dict]:
+    """Deadline-miss rate per mode, paced at 1 kHz, the modes interleaved in short segments.
+
+    This VM's scheduling noise alone misses a few percent of 1 ms deadlines, and it drifts
+    over seconds: running the modes in alternating `segment_s` slices exposes them to the
+    same noise, so their difference is the logging's share.
+    """
+    modes = ("off", "sync", "deferred")
+    ticks_per_mode = int(seconds / DT_S)
+    seg = int(segment_s / DT_S)
+    seg -= seg % batch  # whole batches per segment
+    master, slave = synthetic_rows(ticks_per_mode)
+    loops = {m: Loop(_make_logger(m, tmp / "paced.rrd"), m, batch) for m in modes}
+    done = dict.fromkeys(modes, 0)
+    missed = dict.fromkeys(modes, 0)
     period_ns = int(DT_S * 1e9)
     clock: Callable[[], int] = time.monotonic_ns
-    start = clock() + 10 * period_ns
-    missed = 0
-    for k in range(ticks):
-        deadline = start + k * period_ns
-        remaining = deadline - clock() - SPIN_NS
-        if remaining > 0:
-            time.sleep(remaining * 1e-9)
-        while clock() < deadline:
-            pass
-        loop.tick(k, master, slave)
-        # the sites' definition: a tick misses when its work ends after the next tick is due
-        if clock() > deadline + period_ns:
-            missed += 1
-    if logger is not None:
-        logger.close()
-    return {"miss_rate": missed / ticks, "misses": float(missed)}
+    while min(done.values()) < ticks_per_mode:
+        for m in modes:
+            loop, k0 = loops[m], done[m]
+            start = clock() + 5 * period_ns
+            for i in range(min(seg, ticks_per_mode - k0)):
+                deadline = start + i * period_ns
+                remaining = deadline - clock() - SPIN_NS
+                if remaining > 0:
+                    time.sleep(remaining * 1e-9)
+                while clock() < deadline:
+                    pass
+                loop.tick(k0 + i, master, slave)
+                # the sites' definition: a tick misses when its work ends after the next is due
+                if clock() > deadline + period_ns:
+                    missed[m] += 1
+                done[m] += 1
+    for loop in loops.values():
+        if loop.logger is not None:
+            loop.logger.close()
+    return {m: {"miss_rate": missed[m] / done[m], "misses": missed[m]} for m in modes}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -161,9 +176,9 @@ def main(argv: list[str] | None = None) -> int:
         results = {m: free_running(m, args.ticks, args.batch, rrd) for m in modes}
         base = results["off"]["us_per_tick"]
         print(f"free-running, {args.ticks} ticks, master + slave rows in batches of {args.batch}")
-        print(
-            f"{'mode':<10}{'µs/tick':>10}{'cost µs/tick':>14}{'call p50':>10}{'p99':>9}{'max µs':>9}"
-        )
+        head = ("mode", "µs/tick", "cost µs/tick", "call p50", "p99", "max µs")
+        print("".join(f"{h:<10}" if i == 0 else f"{h:>{w}}" for i, (h, w) in
+                      enumerate(zip(head, (10, 10, 14, 10, 9, 9), strict=True))))  # fmt: skip
         for m in modes:
             r = results[m]
             cost = r["us_per_tick"] - base
@@ -172,8 +187,11 @@ def main(argv: list[str] | None = None) -> int:
                 f"{r['call_p50_us']:>10.1f}{r['call_p99_us']:>9.1f}{r['call_max_us']:>9.0f}"
             )
         if args.paced_s > 0:
-            print(f"\npaced at 1 kHz for {args.paced_s:g} s per mode (absolute deadlines)")
-            rates = {m: paced(m, args.paced_s, args.batch, rrd) for m in modes}
+            print(
+                f"\npaced at 1 kHz, {args.paced_s:g} s per mode in interleaved 0.5 s segments"
+                " (absolute deadlines; a miss = work ends after the next tick is due)"
+            )
+            rates = paced(args.paced_s, args.batch, tmp)
             for m in modes:
                 r = rates[m]
                 delta_pp = 100.0 * (r["miss_rate"] - rates["off"]["miss_rate"])

@@ -36,11 +36,8 @@ class RunConfig:
     duration_s: float = 20.0
     # control period and integration step of both sites [s]; the controllers run at 1/dt_s
     dt_s: float = 0.001
-    # seed of every random choice in a run (channel impairments, patient noise)
+    # seed of every random choice in a run (channel impairments)
     seed: int = 0
-    # controller timing: "discrete" holds the torque over a tick (what the sites do),
-    # "continuous" evaluates the controller inside every RK4 stage (in-process comparison only)
-    controller: Literal["discrete", "continuous"] = "discrete"
 
     def __post_init__(self) -> None:
         _positive("run", "duration_s", self.duration_s)

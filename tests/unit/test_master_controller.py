@@ -142,3 +142,24 @@ def test_csv_trajectory_interpolates_and_differentiates() -> None:
 def test_csv_trajectory_errors(text: str, match: str) -> None:
     with pytest.raises(ConfigError, match=match):
         parse_trajectory_csv(text)
+
+
+def test_discrete_1khz_controller_is_close_to_the_continuous_law() -> None:
+    """Holding τ over a 1 ms tick changes the steady tracking by a few percent at most."""
+    from common.config import Config
+    from common.engine import run_inproc
+    from master_site.continuous import simulate_continuous
+
+    cfg = Config()
+    cont = simulate_continuous(cfg, make_trajectory(cfg.trajectory, ARM, 1.0))
+    disc = run_inproc(cfg).master.trace.columns_dict()
+
+    def tail_rms(x: dict) -> np.ndarray:
+        tail = x["t_s"] >= 10.0
+        return np.sqrt(np.mean((x["q1_rad"] - x["qd1_rad"])[tail] ** 2)), np.sqrt(
+            np.mean((x["q2_rad"] - x["qd2_rad"])[tail] ** 2)
+        )
+
+    c, d = tail_rms(cont), tail_rms(disc)
+    assert np.allclose(d, c, rtol=0.05)
+    assert max(c) < 1e-3
