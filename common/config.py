@@ -245,6 +245,75 @@ class PatientConfig:
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
+class SafetyConfig:
+    """The slave's safety supervisor: force, speed and workspace limits, link watchdog."""
+
+    # largest contact force allowed on the patient [N]; the slave holds before reaching it
+    force_limit_N: float = 40.0
+    # fraction of the force limit at which the slave enters its protective hold
+    force_hold_fraction: float = 0.85
+    # largest end-effector speed [m/s]
+    speed_limit_mps: float = 5.0
+    # workspace: allowed distance of the end effector from the shoulder [m]
+    workspace_m: Pair = (0.15, 1.9)
+    # arrival gap after which the link counts as degraded [s]
+    degraded_gap_s: float = 0.005
+    # link watchdog: arrival gap after which the slave holds [s]
+    watchdog_s: float = 0.020
+    # how long the link must be fresh (and forces low) before the slave resumes [s]
+    resume_after_s: float = 0.05
+    # fraction of the force limit below which the slave may resume
+    resume_force_fraction: float = 0.7
+    # time over which a hold takes over from the impedance law [s]
+    hold_blend_s: float = 0.02
+    # time over which the hold stops compensating the patient's force [s]
+    hold_ramp_s: float = 0.2
+    # time over which the reference glides back onto the master's trajectory [s]
+    resume_ramp_s: float = 0.5
+    # stiffness and damping of the compliant hold [N/m, N·s/m]
+    hold_stiffness_N_per_m: float = 10.0
+    hold_damping_Ns_per_m: float = 20.0
+    # master samples older than this (receiver clock - send time) are dropped [s]
+    max_sample_age_s: float = 1.0
+    # supervisor off: the paper's bare law, for comparisons only
+    enabled: bool = True
+
+    def __post_init__(self) -> None:
+        for name in (
+            "force_limit_N",
+            "speed_limit_mps",
+            "watchdog_s",
+            "hold_blend_s",
+            "hold_ramp_s",
+            "resume_ramp_s",
+            "max_sample_age_s",
+        ):
+            _positive("safety", name, getattr(self, name))
+        for name in ("degraded_gap_s", "resume_after_s", "hold_stiffness_N_per_m",
+                     "hold_damping_Ns_per_m"):  # fmt: skip
+            _non_negative("safety", name, getattr(self, name))
+        for name in ("force_hold_fraction", "resume_force_fraction"):
+            v = getattr(self, name)
+            if not 0 < v <= 1:
+                raise ConfigError(f"safety.{name} must be in (0, 1], got {v!r}")
+        if self.resume_force_fraction > self.force_hold_fraction:
+            raise ConfigError(
+                "safety.resume_force_fraction must not exceed safety.force_hold_fraction, got "
+                f"{self.resume_force_fraction!r} > {self.force_hold_fraction!r}"
+            )
+        lo, hi = self.workspace_m
+        if not 0 <= lo < hi:
+            raise ConfigError(
+                f"safety.workspace_m must be [min, max] with 0 <= min < max, got {[lo, hi]}"
+            )
+        if self.degraded_gap_s > self.watchdog_s:
+            raise ConfigError(
+                f"safety.degraded_gap_s ({self.degraded_gap_s!r}) must not exceed "
+                f"safety.watchdog_s ({self.watchdog_s!r})"
+            )
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
 class NetworkConfig:
     """Impairment of each direction, in tc netem's vocabulary (empty: a perfect link)."""
 
@@ -265,6 +334,7 @@ class Config:
     master: MasterConfig = field(default_factory=MasterConfig)
     slave: SlaveConfig = field(default_factory=SlaveConfig)
     patient: PatientConfig = field(default_factory=PatientConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
     network: NetworkConfig = field(default_factory=NetworkConfig)
 
 

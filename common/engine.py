@@ -89,6 +89,11 @@ class RunResult:
             self.network_metrics(),
             timing,
             {"transport": "inproc", "clock": "virtual", **(run_info or {})},
+            self.slave.supervisor.summary()["events"],
+            {
+                "lost_ticks": self.master.feedback_lost_ticks,
+                "events": self.master.feedback_events[:200],
+            },
         )
 
 

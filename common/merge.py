@@ -82,8 +82,16 @@ def merge_run(
     }
     if netem is not None:
         info["netem_events"] = netem.get("events", [])
+    slave_site = sites["slave"] or {}
     metrics = compute_metrics(
-        cfg, _columns(traces["master"]), _columns(traces["slave"]), network, timing, info
+        cfg,
+        _columns(traces["master"]),
+        _columns(traces["slave"]),
+        network,
+        timing,
+        info,
+        slave_site.get("safety", {}).get("events"),
+        (sites["master"] or {}).get("feedback"),
     )
     write_outputs(out_dir, metrics, traces["master"], traces["slave"], figures=figures)
     return metrics

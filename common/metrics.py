@@ -93,6 +93,24 @@ def slave_metrics(s: Columns, m: Columns, H_true: tuple[float, float]) -> dict[s
             _rms, s["xs_x_m"] - s["xref_x_m"], s["xs_y_m"] - s["xref_y_m"]
         ),
         "finite": bool(np.all(np.isfinite(s["xs_x_m"])) and np.all(np.isfinite(s["xs_y_m"]))),
+        "safety": safety_metrics(s),
+    }
+
+
+def safety_metrics(s: Columns) -> dict[str, Any]:
+    """Ticks spent in each safety state and the number of state changes (from the trace)."""
+    from common.protocol import SAFETY_STATES
+
+    state = s["safety"].astype(int) if s["safety"].size else np.zeros(0, dtype=int)
+    ticks = {name: int(np.sum(state == i)) for i, name in enumerate(SAFETY_STATES)}
+    changes = np.flatnonzero(np.diff(state) != 0) + 1
+    hold = SAFETY_STATES.index("HOLD")
+    first_hold = np.flatnonzero(state == hold)
+    return {
+        "ticks": ticks,
+        "transitions": int(changes.size),
+        "first_hold_s": float(s["t_s"][first_hold[0]]) if first_hold.size else None,
+        "final_state": SAFETY_STATES[state[-1]] if state.size else None,
     }
 
 
@@ -130,13 +148,18 @@ def compute_metrics(
     network: dict[str, Any],
     timing: dict[str, Any],
     run_info: dict[str, Any] | None = None,
+    safety_events: list[dict[str, Any]] | None = None,
+    feedback: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """The whole metrics.json document."""
+    slave_part = slave_metrics(slave, master, cfg.slave.H_true_kg)
+    slave_part["safety"]["force_limit_N"] = cfg.safety.force_limit_N
+    slave_part["safety"]["events"] = safety_events if safety_events is not None else []
     return {
         "schema": "telerehab.metrics/1",
         "run": run_info or {},
-        "master": master_metrics(master, cfg.run.duration_s),
-        "slave": slave_metrics(slave, master, cfg.slave.H_true_kg),
+        "master": {**master_metrics(master, cfg.run.duration_s), "feedback": feedback},
+        "slave": slave_part,
         "network": network,
         "timing": timing,
         "config": config_to_dict(cfg),

@@ -322,14 +322,25 @@ class Inbox:
     Every payload offered is counted exactly once: accepted, or dropped under one reason.
     """
 
-    __slots__ = ("_record", "_verify", "accepted", "arrived", "drops", "latency_ms", "latest")
+    __slots__ = (
+        "_max_age_ns",
+        "_record",
+        "_verify",
+        "accepted",
+        "arrived",
+        "drops",
+        "latency_ms",
+        "latest",
+    )
 
     def __init__(
         self,
         record: type,
         verify: Callable[[bytes, bytes | None], tuple[int, int]] | None = None,
+        max_age_ns: int | None = None,
     ) -> None:
         self._record = record
+        self._max_age_ns = max_age_ns
         self._verify = verify
         self.latest: Any = None
         self.arrived = 0
@@ -356,7 +367,11 @@ class Inbox:
             self.drops["auth_mismatch"] += 1
             return False
         # the link's latency counts every valid arrival, late (stale) ones included
-        self.latency_ms.append((now_ns - msg.t_send_ns) * 1e-6)
+        age_ns = now_ns - msg.t_send_ns
+        self.latency_ms.append(age_ns * 1e-6)
+        if self._max_age_ns is not None and age_ns > self._max_age_ns:
+            self.drops["too_old"] += 1
+            return False
         latest = self.latest
         if latest is not None:
             if msg.boot == latest.boot:

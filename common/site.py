@@ -200,6 +200,8 @@ class Site:
         }
         if self.role == "slave":
             status["safety"] = core.safety
+        else:
+            status["feedback"] = "lost" if core.feedback_lost else "ok"
         pub.put(msgpack.packb(status))
 
     def _flush_trace(self) -> None:
@@ -285,7 +287,25 @@ class Site:
         return report
 
     def _on_finish(self, status_pub: zenoh.Publisher) -> None:
-        """Hook for the role-specific end of a run (the slave's protective stop)."""
+        """The slave never just stops driving the patient's arm: on a signal it holds,
+        ramps the force down and brakes (HOLD, then STOPPED), ticking on its own clock
+        without the link; at the normal end it brakes where the run ended."""
+        if self.role != "slave":
+            return
+        core = self.core
+        sup = core.supervisor
+        if not self._stop.event.is_set():
+            sup.finish(core.t)
+            core.safety = sup.state
+            return
+        core.request_stop()
+        realtime = self.opts.clock == "realtime"
+        limit = core.k + int(2.0 / self.cfg.run.dt_s)
+        while sup.state != "STOPPED" and core.k < limit:
+            core.step()
+            if realtime:
+                time.sleep(self.cfg.run.dt_s)
+        log.info("slave: %s at tick %d after the stop request", sup.state, core.k)
 
     def _signal_name(self) -> str:
         return signal.Signals(self._stop.signal).name if self._stop.signal else "request"
@@ -382,6 +402,18 @@ class Site:
             "inbox": {**inbox.counters(), "latency_ms": percentiles_ms(inbox.latency_ms)},
             "timing": timing,
             "config": config_to_dict(self.cfg),
+            **self._role_metrics(),
+        }
+
+    def _role_metrics(self) -> dict[str, Any]:
+        core = self.core
+        if self.role == "slave":
+            return {"safety": core.supervisor.summary()}
+        return {
+            "feedback": {
+                "lost_ticks": core.feedback_lost_ticks,
+                "events": core.feedback_events[:200],
+            }
         }
 
     def _write_outputs(self, completed: bool, wall_s: float, error: str | None) -> SiteReport:

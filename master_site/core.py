@@ -50,6 +50,12 @@ class MasterCore:
         self.k = 0
         self.state: State = start_state(cfg, trajectory)
         self.inbox = Inbox(SlaveState)
+        # slave feedback watch: lost after the slave's watchdog time without a fresh sample
+        self._feedback_timeout_s = cfg.safety.watchdog_s
+        self._fresh_k = 0
+        self.feedback_lost = False
+        self.feedback_lost_ticks = 0
+        self.feedback_events: list[dict[str, object]] = []
         self.trace = TraceBuffer(MASTER_COLUMNS)
         self.sent = 0
         self._desired_acc = cfg.master.xddot_source == "desired"
@@ -90,7 +96,17 @@ class MasterCore:
 
     def receive(self, payload: bytes, now_ns: int, attachment: bytes | None = None) -> None:
         """Offer one delivered slave payload to the inbox."""
-        self.inbox.offer(payload, now_ns, attachment)
+        if self.inbox.offer(payload, now_ns, attachment):
+            self._fresh_k = self.k
+
+    def _watch_feedback(self, t: float) -> None:
+        """The master keeps running without feedback, but says so (events, status)."""
+        lost = (self.k - self._fresh_k) * self.dt > self._feedback_timeout_s
+        if lost != self.feedback_lost:
+            self.feedback_lost = lost
+            self.feedback_events.append({"t_s": t, "feedback": "lost" if lost else "back"})
+        if lost:
+            self.feedback_lost_ticks += 1
 
     def step(self) -> None:
         """Control law at t_k, one RK4 step to t_(k+1), one trace row."""
@@ -103,6 +119,7 @@ class MasterCore:
         tau1, tau2, u1, u2, ws1, ws2, W_norm = self.controller.update(q, qd, dt)
         Delta1, Delta2, d1, d2 = arm.uncertainty(q1, q2, w1, w2)
         x, y, dx, dy, ddx, ddy = self._ee
+        self._watch_feedback(t)
         fb = self.inbox.latest
         if fb is None:
             fe_x = fe_y = age_ms = math.nan

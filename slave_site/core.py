@@ -17,6 +17,7 @@ from master_site.core import start_state
 from master_site.trajectory import Trajectory
 from slave_site.impedance import AdaptiveImpedance, lyapunov, step_end_effector
 from slave_site.patients import make_patient
+from slave_site.safety import HOLD, STOPPED, Supervisor
 
 SLAVE_COLUMNS = (
     "t_s",
@@ -26,7 +27,7 @@ SLAVE_COLUMNS = (
     "fe_x_N", "fe_y_N", "Hhat_x_kg", "Hhat_y_kg", "U_x_N", "U_y_N",
     "s_x", "s_y", "V",
     "qs1_rad", "qs2_rad",
-    "master_seq", "master_age_ms", "safety",
+    "master_seq", "master_age_ms", "safety", "link_gap_ms",
 )  # fmt: skip
 
 
@@ -47,7 +48,16 @@ class SlaveCore:
         self.impedance = AdaptiveImpedance(cfg.slave, self.dt)
         self.H_true = cfg.slave.H_true_kg
         self._gamma_H = cfg.slave.gamma_H
-        self.inbox = Inbox(MasterState)
+        self.inbox = Inbox(MasterState, max_age_ns=int(cfg.safety.max_sample_age_s * 1e9))
+        self.supervisor = Supervisor(cfg.safety, self.dt)
+        safety = cfg.safety
+        self._K_hold, self._B_hold = safety.hold_stiffness_N_per_m, safety.hold_damping_Ns_per_m
+        # tick of the last fresh master sample (the watchdog counts from the start)
+        self._fresh_k = 0
+        self._U_last = (0.0, 0.0)
+        self._x_hold = (x, y)
+        self._x_resume: tuple[float, float] | None = None
+        self._alpha_resume = 0.0
         self.trace = TraceBuffer(SLAVE_COLUMNS)
         self.safety = "RUN"
         self.k = 0
@@ -77,8 +87,25 @@ class SlaveCore:
         )  # fmt: skip
 
     def receive(self, payload: bytes, now_ns: int, attachment: bytes | None = None) -> None:
-        """Offer one delivered master payload to the inbox."""
-        self.inbox.offer(payload, now_ns, attachment)
+        """Offer one delivered master payload to the inbox; a new sample feeds the watchdog."""
+        if self.inbox.offer(payload, now_ns, attachment):
+            self._fresh_k = self.k
+
+    def request_stop(self) -> None:
+        """Shutdown: the supervisor holds, ramps the force down, then stops."""
+        self.supervisor.request_stop()
+
+    def _hold_command(
+        self, x: float, y: float, dx: float, dy: float, fx: float, fy: float, w: float, alpha: float
+    ) -> tuple[float, float]:
+        """Compliant hold about the hold pose, compensating alpha of the patient's force,
+        blended in (w) from the last command of the law."""
+        K, B = self._K_hold, self._B_hold
+        hx, hy = self._x_hold
+        ux = -K * (x - hx) - B * dx - alpha * fx
+        uy = -K * (y - hy) - B * dy - alpha * fy
+        lx, ly = self._U_last
+        return lx + w * (ux - lx), ly + w * (uy - ly)
 
     def step(self) -> None:
         """Impedance law at t_k on the newest master sample, RK4 to t_(k+1), one trace row."""
@@ -93,25 +120,64 @@ class SlaveCore:
             master_seq, age_ms = float(m.seq), (t - m.t_sim_s) * 1e3
             if m.q_rad[1]:
                 self._elbow = math.copysign(1.0, m.q_rad[1])
+        received = (xM, yM, dxM, dyM)  # traced as received, before any resume blend
         state = self.state
         x, y, dx, dy = state
         fx, fy = self._fe
         imp = self.impedance
         Hx, Hy = imp.H_hat  # Ĥ at t_k, before this tick's update
-        Ux, xm_x, dxm_x, _, _, s_x = imp.axis(0, xM, dxM, ddxM, x, dx, fx, dt)
-        Uy, xm_y, dxm_y, _, _, s_y = imp.axis(1, yM, dyM, ddyM, y, dy, fy, dt)
+        sup = self.supervisor
+        gap_s = (self.k - self._fresh_k) * dt
+        before = sup.state
+        safety = sup.update(t, gap_s, x, y, dx, dy, fx, fy)
+        if safety == HOLD or safety == STOPPED:
+            if before != safety and safety == HOLD:
+                self._x_hold = (x, y)
+            w, alpha = sup.hold_weights(t)
+            Ux, Uy = self._hold_command(x, y, dx, dy, fx, fy, w, alpha)
+            self._alpha_resume = alpha
+            (xm_x, xm_y), (dxm_x, dxm_y), s_x, s_y = self._x_hold, (0.0, 0.0), 0.0, 0.0
+        else:
+            if before == HOLD:
+                # back from a hold: the reference starts where the arm is, with δ = 0
+                imp.reset_deviation()
+                self._x_resume = (x, y)
+            ramp = sup.resume_blend(t) if self._x_resume is not None else None
+            if ramp is not None:
+                b, db, ddb = ramp
+                rx, ry = self._x_resume
+                ox, oy = xM - rx, yM - ry
+                xM, yM = rx + b * ox, ry + b * oy
+                ddxM, ddyM = b * ddxM + 2 * db * dxM + ddb * ox, b * ddyM + 2 * db * dyM + ddb * oy
+                dxM, dyM = b * dxM + db * ox, b * dyM + db * oy
+            else:
+                self._x_resume = None
+            Ux, xm_x, dxm_x, _, _, s_x = imp.axis(0, xM, dxM, ddxM, x, dx, fx, dt)
+            Uy, xm_y, dxm_y, _, _, s_y = imp.axis(1, yM, dyM, ddyM, y, dy, fy, dt)
+            if ramp is not None:
+                K, B, a = self._K_hold, self._B_hold, self._alpha_resume
+                rx, ry = self._x_resume
+                hx = -K * (x - rx) - B * dx - a * fx
+                hy = -K * (y - ry) - B * dy - a * fy
+                Ux, Uy = hx + b * (Ux - hx), hy + b * (Uy - hy)
+            self._U_last = (Ux, Uy)
+        self.safety = safety
         V = lyapunov(self.H_true, (Hx, Hy), (s_x, s_y), self._gamma_H)
         q1, q2 = self._q
         self.trace.append(
             (
                 t, x, y, dx, dy, xm_x, xm_y, dxm_x, dxm_y,
-                xM, yM, dxM, dyM, fx, fy, Hx, Hy, Ux, Uy,
+                *received, fx, fy, Hx, Hy, Ux, Uy,
                 s_x, s_y, V, q1, q2,
-                master_seq, age_ms, float(SAFETY_STATES.index(self.safety)),
+                master_seq, age_ms, float(SAFETY_STATES.index(safety)), gap_s * 1e3,
             )
         )  # fmt: skip
         force = self.patient.force
-        self.state = state = step_end_effector(state, (Ux, Uy), self.H_true, force, t, dt)
+        if safety == STOPPED:
+            # braked where it stopped
+            self.state = state = (x, y, 0.0, 0.0)
+        else:
+            self.state = state = step_end_effector(state, (Ux, Uy), self.H_true, force, t, dt)
         self.k += 1
         self._x_ref = (xm_x, xm_y)
         self._fe = force(self.k * dt, *state)

@@ -113,6 +113,12 @@ class AdaptiveImpedance:
         return AxisOutput(U, x_m, dx_m, ddx_m, v, s)
 
 
+    def reset_deviation(self) -> None:
+        """δ = δ̇ = 0: the reference restarts on the master's trajectory (after a hold)."""
+        self.delta = [0.0, 0.0]
+        self.ddelta = [0.0, 0.0]
+
+
 def lyapunov(
     H_true: tuple[float, float], H_hat: tuple[float, float], s: tuple[float, float], gamma_H: float
 ) -> float:

@@ -233,8 +233,9 @@ def test_deferred_sends_wait_for_pump_and_close_drains_them(tmp_path: Path) -> N
     lg = RerunLogger(save_spec(tmp_path / "d.rrd"), role="slave", session="s", run_id="r",
                      wall_clock=False)  # fmt: skip
     lg.log_rows("slave", cols, defer=True)
+    assert lg.pending == 1  # the batch's plan: logging it cost this tick nothing
+    assert lg.pump(1) > len(entity_paths("slave"))  # planned: one send per entity + arms …
     queued = lg.pending
-    assert queued > len(entity_paths("slave"))  # + styles, safety, arms
     assert lg.pump(3) == queued - 3
     lg.close()
     lg.close()  # idempotent
@@ -360,7 +361,10 @@ def test_signal_leaves_a_complete_readable_file(tmp_path: Path, how: str) -> Non
     store = RrdReader(path).store()
     assert "/master/position/joint1" in store.summary()
     counts = temporal_rows(path)
-    assert counts["/master/position/joint1"] == rows
+    # the signal lands between bytecodes: maybe after a batch was logged, before it was counted
+    # and it may interrupt one entity's send: that entity then misses the last batch
+    for p in entity_paths("master"):
+        assert counts[f"/{p}"] in (rows, rows + 100), p
     done = subprocess.run(
         [*rerun_cli(), "rrd", "verify", str(path)],
         capture_output=True,

@@ -1,0 +1,194 @@
+"""The slave's safety supervisor: the patient is never hurt, whatever the link does.
+
+Pure and tick-driven. Each tick it takes the link's arrival gap (time since the last fresh
+master sample) and the measured end-effector state and contact force, and decides:
+
+    RUN       the impedance law follows the master
+    DEGRADED  the link is late (gap > degraded_gap_s): still following the newest sample
+    HOLD      protective hold: watchdog expired, or a force / speed / workspace limit was
+              approached. The slave stops following, holds its pose compliantly and stops
+              compensating the patient's force (ramped down), so the arm yields to the patient
+    STOPPED   end of run or shutdown: after a hold, the arm is braked where it is
+
+From HOLD it resumes when the link has been fresh and the force low for resume_after_s, and
+then glides back: the reference moves from where the arm is to the master's trajectory along
+a minimum-jerk blend, and the command blends from the hold to the law, so nothing jumps.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from common.config import SafetyConfig
+
+RUN, DEGRADED, HOLD, STOPPED = "RUN", "DEGRADED", "HOLD", "STOPPED"
+
+
+def blend(u: float) -> tuple[float, float, float]:
+    """Minimum-jerk blend β(u) on [0, 1] and its first two derivatives in u."""
+    if u <= 0.0:
+        return 0.0, 0.0, 0.0
+    if u >= 1.0:
+        return 1.0, 0.0, 0.0
+    u2 = u * u
+    return (
+        u2 * u * (10.0 - 15.0 * u + 6.0 * u2),
+        30.0 * u2 * (1.0 - u) ** 2,
+        60.0 * u * (1.0 - u) * (1.0 - 2.0 * u),
+    )
+
+
+@dataclass(frozen=True, slots=True)
+class Transition:
+    """One change of safety state."""
+
+    t_s: float
+    before: str
+    after: str
+    reason: str
+    # arrival gap when it happened [s]
+    gap_s: float
+
+
+class Supervisor:
+    """The safety state machine; `update` once per tick, before the control law."""
+
+    __slots__ = (
+        "_cfg",
+        "_dt",
+        "_good_s",
+        "_stop_requested",
+        "hold_since_s",
+        "resume_since_s",
+        "state",
+        "ticks",
+        "transitions",
+    )
+
+    def __init__(self, cfg: SafetyConfig, dt: float) -> None:
+        self._cfg = cfg
+        self._dt = dt
+        self.state = RUN
+        self.ticks = {RUN: 0, DEGRADED: 0, HOLD: 0, STOPPED: 0}
+        self.transitions: list[Transition] = []
+        self.hold_since_s: float | None = None
+        self.resume_since_s: float | None = None
+        self._good_s = 0.0
+        self._stop_requested = False
+
+    def request_stop(self) -> None:
+        """Shutdown: hold now, then stop once the hold has ramped the force down."""
+        self._stop_requested = True
+
+    @property
+    def stopping(self) -> bool:
+        return self._stop_requested
+
+    def finish(self, t: float) -> None:
+        """The run is over: brake where the arm is."""
+        self._go(t, STOPPED, "end of run", 0.0)
+
+    def _go(self, t: float, state: str, reason: str, gap_s: float) -> None:
+        if state == self.state:
+            return
+        self.transitions.append(Transition(t, self.state, state, reason, gap_s))
+        if state == HOLD:
+            self.hold_since_s = t
+            self.resume_since_s = None
+            self._good_s = 0.0
+        elif state in (RUN, DEGRADED) and self.state == HOLD:
+            self.resume_since_s = t
+            self.hold_since_s = None
+        self.state = state
+
+    def limit_reason(self, x: float, y: float, dx: float, dy: float, fx: float, fy: float) -> str:
+        """Which limit the measured state approaches ('' when none)."""
+        cfg = self._cfg
+        if math.hypot(fx, fy) > cfg.force_hold_fraction * cfg.force_limit_N:
+            return "force"
+        if math.hypot(dx, dy) > cfg.speed_limit_mps:
+            return "speed"
+        r = math.hypot(x, y)
+        if not cfg.workspace_m[0] <= r <= cfg.workspace_m[1]:
+            return "workspace"
+        # NaN anywhere is a fault, not a state to act on
+        if not all(map(math.isfinite, (x, y, dx, dy, fx, fy))):
+            return "not_finite"
+        return ""
+
+    def update(
+        self, t: float, gap_s: float, x: float, y: float, dx: float, dy: float, fx: float, fy: float
+    ) -> str:
+        """The state for this tick."""
+        cfg = self._cfg
+        state = self.state
+        if state == STOPPED:
+            pass
+        elif self._stop_requested:
+            if state != HOLD:
+                self._go(t, HOLD, "stop requested", gap_s)
+            elif self.hold_since_s is not None and t - self.hold_since_s >= cfg.hold_ramp_s:
+                self._go(t, STOPPED, "stop requested", gap_s)
+        elif not cfg.enabled:
+            pass
+        elif state in (RUN, DEGRADED):
+            reason = self.limit_reason(x, y, dx, dy, fx, fy)
+            if reason:
+                self._go(t, HOLD, reason, gap_s)
+            elif gap_s > cfg.watchdog_s:
+                self._go(t, HOLD, "watchdog", gap_s)
+            elif gap_s > cfg.degraded_gap_s:
+                self._go(t, DEGRADED, "link late", gap_s)
+            else:
+                self._go(t, RUN, "link fresh", gap_s)
+        else:  # HOLD
+            calm = (
+                gap_s <= cfg.degraded_gap_s
+                and math.hypot(fx, fy) < cfg.resume_force_fraction * cfg.force_limit_N
+                and math.hypot(dx, dy) < 0.5 * cfg.speed_limit_mps
+                and cfg.workspace_m[0] <= math.hypot(x, y) <= cfg.workspace_m[1]
+            )
+            self._good_s = self._good_s + self._dt if calm else 0.0
+            if self._good_s >= cfg.resume_after_s - 1e-12:
+                self._go(t, RUN, "resume", gap_s)
+        self.ticks[self.state] += 1
+        return self.state
+
+    def resume_blend(self, t: float) -> tuple[float, float, float] | None:
+        """β, β̇, β̈ (time derivatives) of the glide back after a hold, or None when done."""
+        if self.resume_since_s is None:
+            return None
+        T = self._cfg.resume_ramp_s
+        u = (t - self.resume_since_s) / T
+        if u >= 1.0:
+            self.resume_since_s = None
+            return None
+        b, db, ddb = blend(u)
+        return b, db / T, ddb / (T * T)
+
+    def hold_weights(self, t: float) -> tuple[float, float]:
+        """(w, α): how much of the command is the hold's (blend-in from the last law command)
+        and how much of the patient's force the hold still compensates (ramped out)."""
+        cfg = self._cfg
+        since = t - (self.hold_since_s if self.hold_since_s is not None else t)
+        w = min(1.0, since / cfg.hold_blend_s)
+        alpha = max(0.0, 1.0 - since / cfg.hold_ramp_s)
+        return w, alpha
+
+    def summary(self) -> dict[str, object]:
+        """Ticks per state and the transitions, for metrics.json."""
+        return {
+            "ticks": dict(self.ticks),
+            "transitions": len(self.transitions),
+            "events": [
+                {
+                    "t_s": tr.t_s,
+                    "from": tr.before,
+                    "to": tr.after,
+                    "reason": tr.reason,
+                    "gap_ms": tr.gap_s * 1e3,
+                }  # fmt: skip
+                for tr in self.transitions[:200]
+            ],
+        }
