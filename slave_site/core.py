@@ -130,7 +130,7 @@ class SlaveCore:
         gap_s = (self.k - self._fresh_k) * dt
         before = sup.state
         safety = sup.update(t, gap_s, x, y, dx, dy, fx, fy)
-        if safety == HOLD or safety == STOPPED:
+        if safety in (HOLD, STOPPED):
             if before != safety and safety == HOLD:
                 self._x_hold = (x, y)
             w, alpha = sup.hold_weights(t)

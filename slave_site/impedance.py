@@ -112,7 +112,6 @@ class AdaptiveImpedance:
         self.ddelta[i] = p21 * d + p22 * dd + g2 * u_ref
         return AxisOutput(U, x_m, dx_m, ddx_m, v, s)
 
-
     def reset_deviation(self) -> None:
         """δ = δ̇ = 0: the reference restarts on the master's trajectory (after a hold)."""
         self.delta = [0.0, 0.0]

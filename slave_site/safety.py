@@ -188,7 +188,7 @@ class Supervisor:
                     "to": tr.after,
                     "reason": tr.reason,
                     "gap_ms": tr.gap_s * 1e3,
-                }  # fmt: skip
+                }
                 for tr in self.transitions[:200]
             ],
         }

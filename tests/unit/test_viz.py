@@ -246,6 +246,47 @@ def test_deferred_sends_wait_for_pump_and_close_drains_them(tmp_path: Path) -> N
         assert counts[f"/{p}"] == 100, p
 
 
+def test_fast_columns_equal_what_the_archetypes_build(tmp_path: Path) -> None:
+    """viz builds Arrow columns itself (3x cheaper): same types, metadata and values as rerun's."""
+    import rerun as rr
+
+    from common import viz
+
+    rng = np.random.default_rng(1)
+    n = 3
+    o, v, pts = rng.random((n, 2)), rng.random((n, 2)), rng.random((2 * n, 2))
+    strips, scalars = rng.random((2 * n, 3, 2)), rng.random((n, 3))
+    pairs = {
+        "arrows": (rr.Arrows2D.columns(origins=o, vectors=v),
+                   [viz._column(viz.D_ORIGINS, viz._vec2(o), n),
+                    viz._column(viz.D_VECTORS, viz._vec2(v), n)]),
+        "points": (rr.Points2D.columns(positions=pts).partition(np.full(n, 2)),
+                   [viz._column(viz.D_POSITIONS, viz._vec2(pts), n, 2)]),
+        "strips": (rr.LineStrips2D.columns(strips=strips).partition(np.full(n, 2)),
+                   [viz._column(viz.D_STRIPS, viz._strips(strips), n, 2)]),
+        "scalars": (rr.Scalars.columns(scalars=scalars), [viz._scalar_column(scalars)]),
+    }  # fmt: skip
+    path = tmp_path / "cmp.rrd"
+    rec = rr.RecordingStream("viz-test", recording_id="cmp")
+    rec.save(path)
+    index = [rr.TimeColumn("sim_time", duration=np.arange(n) * 0.1)]
+    for name, (reference, fast) in pairs.items():
+        rec.send_columns(f"ref/{name}", indexes=index, columns=reference)
+        rec.send_columns(f"new/{name}", indexes=index, columns=fast)
+    rec.flush()
+    rec.disconnect()
+    got = {c.entity_path: c.to_record_batch() for c in RrdReader(path).stream()}
+    for name in pairs:
+        ref, new = got[f"/ref/{name}"], got[f"/new/{name}"]
+        for field in ref.schema:
+            if field.name.startswith("rerun.controls"):
+                continue
+            other = new.schema.field(field.name)
+            assert other.type == field.type, (name, field.name)
+            assert dict(other.metadata or {}) == dict(field.metadata or {}), (name, field.name)
+            assert new.column(field.name).to_pylist() == ref.column(field.name).to_pylist()
+
+
 # --------------------------------------------------------------------------- several processes
 
 
