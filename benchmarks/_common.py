@@ -137,10 +137,8 @@ class Child:
         """Close stdin, then SIGTERM and at last SIGKILL the child's process group."""
         self.close_stdin()
         if self.popen.poll() is None:
-            try:
+            with contextlib.suppress(subprocess.TimeoutExpired):
                 self.popen.wait(min(grace_s, 2.0))
-            except subprocess.TimeoutExpired:
-                pass
         for sig in (signal.SIGTERM, signal.SIGKILL):
             if self.popen.poll() is not None:
                 break
@@ -210,10 +208,18 @@ class Stack:
     receiver: Child
 
     def run_phase(
-        self, phase: int, mode: str, n: int, *, drain_s: float = 2.0, timeout_s: float = 120.0
+        self,
+        phase: int,
+        mode: str,
+        n: int,
+        *,
+        expected: int | None = None,
+        drain_s: float = 2.0,
+        timeout_s: float = 120.0,
     ) -> dict[str, np.ndarray]:
         """Send n messages (mode "b2b" or "period:NS"); the receiver's record of the phase:
-        seq (index inside the phase), t_send_ns, t_recv_ns, sorted by index."""
+        seq (index inside the phase), t_send_ns, t_recv_ns, sorted by index. The receiver
+        waits up to drain_s for `expected` messages (default: all that were sent)."""
         if mode == "b2b":
             self.receiver.send(f"ack {self.ack_port}")
         else:
@@ -222,7 +228,8 @@ class Stack:
         self.sender.send(f"run {phase} {mode} {n}")
         done = self.sender.wait_line(f"done {phase} ", timeout_s)
         sent = int(ready_fields(done)["sent"])
-        self.receiver.send(f"dump {phase} {sent} {drain_s}")
+        want = sent if expected is None else expected
+        self.receiver.send(f"dump {phase} {want} {drain_s}")
         line = self.receiver.wait_line(f"samples {phase} ", drain_s + 30.0)
         data = json.loads(line.split(" ", 2)[2])
         seq = np.asarray(data["seq"], dtype=np.int64) - phase * PHASE_SPAN
@@ -366,13 +373,32 @@ def machine_note() -> str:
     return f"{os.cpu_count()} CPUs ({model}), load average {load}, Python {sys.version.split()[0]}"
 
 
-class CpuSampler:
-    """Samples /proc/stat in a thread: total CPU busy % and steal % over a measurement, so a
-    figure measured while another job held the CPUs can be recognised."""
+def process_cpu_ticks(pid: int, *, reaped_children: bool = False) -> int:
+    """utime + stime of one process [clock ticks] (plus cutime + cstime: its children that
+    have ended and been waited for), 0 if it is gone."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return 0
+    fields = stat[stat.rindex(")") + 2 :].split()
+    ticks = int(fields[11]) + int(fields[12])
+    if reaped_children:
+        ticks += int(fields[13]) + int(fields[14])
+    return ticks
 
-    def __init__(self, period_s: float = 0.1) -> None:
+
+class CpuSampler:
+    """/proc/stat at the start and end of a measurement (and every period_s in between):
+    the CPU time the whole machine used and the share our own processes used (this one, its
+    ended children, and the live ones of `children`), so that a figure measured while other
+    jobs held the CPUs can be recognised."""
+
+    def __init__(self, children: Children | None = None, period_s: float = 0.1) -> None:
         self.period_s = period_s
+        self.children = children
         self.samples: list[tuple[int, list[int]]] = []
+        self._own0 = 0
+        self._own1 = 0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
 
@@ -381,16 +407,28 @@ class CpuSampler:
         with open("/proc/stat", encoding="ascii") as f:
             return [int(v) for v in f.readline().split()[1:]]
 
+    def _own(self) -> int:
+        ticks = process_cpu_ticks(os.getpid(), reaped_children=True)
+        if self.children is not None:
+            ticks += sum(
+                process_cpu_ticks(c.popen.pid)
+                for c in self.children.all
+                if c.popen.returncode is None
+            )
+        return ticks
+
     def _run(self) -> None:
         while not self._stop.is_set():
             self.samples.append((time.monotonic_ns(), self._read()))
             self._stop.wait(self.period_s)
 
     def __enter__(self) -> CpuSampler:
+        self._own0 = self._own()
         self._thread.start()
         return self
 
     def __exit__(self, *exc: object) -> None:
+        self._own1 = self._own()
         self._stop.set()
         self._thread.join()
         self.samples.append((time.monotonic_ns(), self._read()))
@@ -403,15 +441,27 @@ class CpuSampler:
         total = np.maximum(d.sum(axis=1), 1)
         idle = d[:, 3] + d[:, 4]  # idle + iowait
         steal = d[:, 7] if d.shape[1] > 7 else np.zeros(len(d))
-        return {"t_ns": t[1:], "busy_pct": 100.0 * (total - idle) / total,
-                "steal_pct": 100.0 * steal / total}  # fmt: skip
+        return {
+            "t_ns": t[1:],
+            "busy_pct": 100.0 * (total - idle) / total,
+            "steal_pct": 100.0 * steal / total,
+        }
 
-    def busy_pct(self) -> float:
-        """Average busy % of all CPUs over the whole sampling."""
+    def report(self) -> str:
+        """Machine CPU use over the measurement, ours and the others', in % of one core."""
         if len(self.samples) < 2:
-            return float("nan")
+            return "no CPU samples"
         d = np.array(self.samples[-1][1]) - np.array(self.samples[0][1])
-        return float(100.0 * (d.sum() - d[3] - d[4]) / max(d.sum(), 1))
+        wall_s = (self.samples[-1][0] - self.samples[0][0]) / 1e9
+        hz = os.sysconf("SC_CLK_TCK")
+        busy = (d.sum() - d[3] - d[4]) / hz / wall_s * 100
+        steal = (d[7] if d.size > 7 else 0) / hz / wall_s * 100
+        own = (self._own1 - self._own0) / hz / wall_s * 100
+        return (
+            f"CPU over the measurement, in % of one core ({os.cpu_count()} cores): "
+            f"all {busy:.0f} %, ours {own:.0f} %, other jobs {max(busy - own, 0):.0f} %, "
+            f"steal {steal:.0f} %"
+        )
 
 
 def other_processes_cpu(exclude: set[int], interval_s: float = 1.0) -> list[tuple[str, float]]:
@@ -506,7 +556,8 @@ def _sender(args: argparse.Namespace) -> int:
 
         keys = Keys(args.session)
         session = _zenoh_session(args)
-        pub = session.declare_publisher(keys.m2s_tx, congestion_control=zenoh.CongestionControl.BLOCK)
+        block = zenoh.CongestionControl.BLOCK
+        pub = session.declare_publisher(keys.m2s_tx, congestion_control=block)
         # as a master does: the relay waits for a subscriber of s2m/rx before its timer loop
         session.declare_subscriber(keys.s2m_rx, lambda _s: None)
         watch = PeerWatch(session, keys.alive("*"))

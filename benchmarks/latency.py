@@ -51,6 +51,7 @@ from _common import (
 )
 
 SPACINGS = ("b2b", "1khz")
+QUANTS = ("p50", "p90", "p99", "p99.9")
 TARGET_RATIO = 3.0
 TARGET_B2B_P50_US = 100.0
 TARGET_B2B_P99_US = 300.0
@@ -112,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
     }
     lost: dict[str, int] = {s: 0 for s in names}
     started = time.perf_counter()
-    with Children() as children, CpuSampler() as cpu:
+    with Children() as children, CpuSampler(children) as cpu:
         stacks = [make_stack(children, s) for s in names]
         print(f"started {len(stacks)} stacks in {time.perf_counter() - started:.1f} s")
         phase = 0
@@ -130,12 +131,12 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print(f"one-way latency [µs], {args.samples} samples per phase after {args.warmup} warm-up, "
           f"{args.rounds} rounds: median over rounds [min-max]")  # fmt: skip
-    print(f"{'stack':<12}{'spacing':<9}{'p50':>18}{'p90':>18}{'p99':>18}{'p99.9':>18}{'max':>20}")
+    print(f"{'stack':<15}{'spacing':<8}" + "".join(f"{q:>18}" for q in QUANTS) + f"{'max':>20}")
     for s in names:
         for sp in SPACINGS:
             rounds = results[s][sp]
             row = [spread([x[q] for x in rounds]) for q in ("p50", "p90", "p99", "p999", "max")]
-            print(f"{s:<12}{sp:<9}" + "".join(f"{c:>18}" for c in row[:4]) + f"{row[4]:>20}")
+            print(f"{s:<15}{sp:<8}" + "".join(f"{c:>18}" for c in row[:4]) + f"{row[4]:>20}")
     print(f"messages lost: {lost}")
     print()
     ratios: dict[str, dict[str, dict[str, list[float]]]] = {}
@@ -171,12 +172,19 @@ def main(argv: list[str] | None = None) -> int:
                 r = float(np.median(ratios["zenoh"][sp]["p50"]))
                 print(f"  ratio p50 {sp} {r:.2f} (target <= {TARGET_RATIO:.0f}): "
                       f"{'met' if r <= TARGET_RATIO else 'NOT met'}")  # fmt: skip
-    print(f"CPU busy over the run (both cores): {cpu.busy_pct():.0f} %; wall {wall:.0f} s")
+    print(cpu.report())
+    print(f"wall {wall:.0f} s")
     if args.json:
         Path(args.json).write_text(
             json.dumps(
-                {"machine": machine_note(), "args": vars(args), "results": results,
-                 "ratios": ratios, "lost": lost},  # fmt: skip
+                {
+                    "machine": machine_note(),
+                    "cpu": cpu.report(),
+                    "args": vars(args),
+                    "results": results,
+                    "ratios": ratios,
+                    "lost": lost,
+                },
                 indent=1,
             )
         )

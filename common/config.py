@@ -194,6 +194,8 @@ class SlaveConfig:
     H_true_kg: Pair = (2.0, 2.0)
     # initial inertia estimate Ĥ(0) per axis [kg]
     H_hat0_kg: Pair = (0.0, 0.0)
+    # projection bounds of Ĥ [kg]: robust adaptation; wide enough never to bind nominally
+    H_hat_bounds_kg: Pair = (0.0, 20.0)
 
     def __post_init__(self) -> None:
         for name in ("lambda1", "lambda2", "lambda_"):
@@ -201,6 +203,17 @@ class SlaveConfig:
         _non_negative("slave", "gamma_H", self.gamma_H)
         for v in self.H_true_kg:
             _positive("slave", "H_true_kg", v)
+        lo, hi = self.H_hat_bounds_kg
+        if not 0 <= lo < hi:
+            raise ConfigError(
+                f"slave.H_hat_bounds_kg must be [min, max] with 0 <= min < max, got {[lo, hi]}"
+            )
+        for v in (*self.H_true_kg, *self.H_hat0_kg):
+            if not lo <= v <= hi:
+                raise ConfigError(
+                    f"slave.H_true_kg and H_hat0_kg must lie within slave.H_hat_bounds_kg "
+                    f"{[lo, hi]}, got {v!r}"
+                )
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -252,6 +265,8 @@ class SafetyConfig:
     force_limit_N: float = 40.0
     # fraction of the force limit at which the slave enters its protective hold
     force_hold_fraction: float = 0.85
+    # the force is judged this far ahead, from its rate of change (time to stop the arm) [s]
+    force_lookahead_s: float = 0.03
     # largest end-effector speed [m/s]
     speed_limit_mps: float = 5.0
     # workspace: allowed distance of the end effector from the shoulder [m]
@@ -265,7 +280,7 @@ class SafetyConfig:
     # fraction of the force limit below which the slave may resume
     resume_force_fraction: float = 0.7
     # time over which a hold takes over from the impedance law [s]
-    hold_blend_s: float = 0.02
+    hold_blend_s: float = 0.005
     # time over which the hold stops compensating the patient's force [s]
     hold_ramp_s: float = 0.2
     # time over which the reference glides back onto the master's trajectory [s]
@@ -289,7 +304,7 @@ class SafetyConfig:
             "max_sample_age_s",
         ):
             _positive("safety", name, getattr(self, name))
-        for name in ("degraded_gap_s", "resume_after_s", "hold_stiffness_N_per_m",
+        for name in ("degraded_gap_s", "resume_after_s", "hold_stiffness_N_per_m", "force_lookahead_s",
                      "hold_damping_Ns_per_m"):  # fmt: skip
             _non_negative("safety", name, getattr(self, name))
         for name in ("force_hold_fraction", "resume_force_fraction"):

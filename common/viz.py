@@ -10,6 +10,7 @@ import tempfile
 import threading
 import time
 import uuid
+import warnings
 from collections import deque
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -22,6 +23,7 @@ import numpy.typing as npt
 import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
+from rerun.chunk import RrdReader
 
 from common.errors import ConfigError, TelerehabError
 
@@ -241,6 +243,8 @@ def _slave_series() -> tuple[_Series, ...]:
         _Series("slave/master_age_ms", ("master_age_ms",), ("age of master sample [ms]",),
                 (SIGNAL,)),
         _Series("slave/safety/level", ("safety",), ("safety (0 RUN … 3 STOPPED)",), (SIGNAL,)),
+        _Series("slave/link_gap_ms", ("link_gap_ms",), ("time since a fresh master sample [ms]",),
+                (SIGNAL,)),
     ]  # fmt: skip
     return tuple(s)
 
@@ -268,8 +272,8 @@ def _ts(name: str, *contents: str) -> rrb.TimeSeriesView:
     )
 
 
-def _per_joint(title: str, path: str) -> rrb.Vertical:
-    return rrb.Vertical(*(_ts(f"{title}, joint {j}", path.format(j=j)) for j in (1, 2)))
+def _per_joint(title: str, path: str) -> list[rrb.TimeSeriesView]:
+    return [_ts(f"{title}, joint {j}", path.format(j=j)) for j in (1, 2)]
 
 
 def make_blueprint() -> rrb.Blueprint:
@@ -298,9 +302,9 @@ def make_blueprint() -> rrb.Blueprint:
             _ts("speed q̇ vs q̇_d", "master/speed/**"),
             name="Fig 3 overview",
         ),
-        rrb.Vertical(*_per_joint("Position q vs q_d", "master/position/joint{j}").contents,
+        rrb.Vertical(*_per_joint("Position q vs q_d", "master/position/joint{j}"),
                      name="Fig 4 position"),
-        rrb.Vertical(*_per_joint("Speed q̇ vs q̇_d", "master/speed/joint{j}").contents,
+        rrb.Vertical(*_per_joint("Speed q̇ vs q̇_d", "master/speed/joint{j}"),
                      name="Fig 5 speed"),
         rrb.Grid(
             *(_ts(f"Position error e{j}", f"master/error/position/joint{j}") for j in (1, 2)),
@@ -308,7 +312,7 @@ def make_blueprint() -> rrb.Blueprint:
             grid_columns=2,
             name="Fig 6 errors",
         ),
-        rrb.Vertical(*_per_joint("Control torque τ", "master/torque/joint{j}").contents,
+        rrb.Vertical(*_per_joint("Control torque τ", "master/torque/joint{j}"),
                      name="Fig 7 torques"),
         rrb.Vertical(*(_ts(f"Ĥ vs H, {a} axis", f"slave/inertia/{a}") for a in ("x", "y")),
                      name="Fig 8 Ĥ"),
@@ -317,11 +321,11 @@ def make_blueprint() -> rrb.Blueprint:
             _ts("Contact force magnitude", "slave/contact_force/magnitude"),
             name="Fig 9 contact force",
         ),
-        rrb.Vertical(*_per_joint("Model uncertainty Δ", "master/uncertainty/joint{j}").contents,
+        rrb.Vertical(*_per_joint("Model uncertainty Δ", "master/uncertainty/joint{j}"),
                      name="Fig 10 Δ"),
         rrb.Vertical(
             *_per_joint("D = Δ + d vs RBF estimate Ŵσ, and d",
-                        "master/disturbance/joint{j}").contents,
+                        "master/disturbance/joint{j}"),
             _ts("RBF weight norm ‖Ŵ‖", "master/W_norm"),
             row_shares=[3, 3, 1],
             name="Fig 11 Ŵσ vs D",
@@ -330,6 +334,8 @@ def make_blueprint() -> rrb.Blueprint:
     slave = rrb.Vertical(
         *(_ts(f"Slave tracking, {a} axis", f"slave/position/{a}") for a in ("x", "y")),
         _ts("Safety level", "slave/safety/level"),
+        _ts("Link gap seen by the safety supervisor [ms]", "slave/link_gap_ms"),
+        _ts("Contact force as received by the master", "master/feedback/force"),
         name="Slave",
     )
     per_direction = [
@@ -346,6 +352,7 @@ def make_blueprint() -> rrb.Blueprint:
         *per_direction,
         rrb.Vertical(
             _ts("Age of the sample applied [ms]", "slave/master_age_ms", "master/feedback/age_ms"),
+            _ts("Slave link gap [ms]", "slave/link_gap_ms"),
             rrb.TextLogView(name="Events", origin="/events"),
         ),
         name="Network",
@@ -372,48 +379,91 @@ def rerun_cli() -> list[str]:
     return [sys.executable, "-m", "rerun_cli"]
 
 
-def merge_recordings(
-    paths: Sequence[Path], out: Path, *, blueprint: bool = True, timeout_s: float = 120.0
-) -> Path:
-    """Merge per-process `.rrd` files into one with `rerun rrd merge` (one blueprint added).
+def recording_ids(path: Path) -> set[str]:
+    """The recording ids an .rrd file holds (a whole-file scan when it has no footer)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "no footer" on a part whose process was killed
+        return {entry.recording_id for entry in RrdReader(path).recordings()}
 
-    Files that do not exist are skipped with a warning (a process that never started);
-    an empty list, a failing CLI or a timeout raises `TelerehabError`.
-    """
-    inputs = [Path(p) for p in paths if Path(p).exists()]
-    for p in paths:
-        if not Path(p).exists():
+
+def _mergeable(paths: Iterable[Path], recording_id: str | None) -> list[Path]:
+    inputs: list[Path] = []
+    for p in map(Path, paths):
+        if not p.exists():
             log.warning("rerun merge: %s does not exist, skipped", p)
+        elif recording_id is not None and recording_id not in recording_ids(p):
+            log.warning("rerun merge: %s belongs to another recording, skipped", p)
+        else:
+            inputs.append(p)
+    return inputs
+
+
+def merge_recordings(
+    paths: Sequence[Path],
+    out: Path,
+    *,
+    recording_id: str | None = None,
+    blueprint: bool = True,
+    timeout_s: float = 120.0,
+) -> Path:
+    """Merge per-process `.rrd` files into one with `rerun rrd merge`, adding one blueprint.
+
+    Missing files are skipped with a warning (a process that never started), and so are files
+    of another recording when `recording_id` is given (a part left over from an earlier run).
+    Parts without a footer (their process was killed) merge fine: the output is complete.
+    It is written next to `out` and renamed over it at the end. No input, a failing CLI or a
+    timeout raises `TelerehabError`.
+    """
+    inputs = _mergeable(paths, recording_id)
     if not inputs:
-        raise TelerehabError(f"rerun merge: none of {[str(p) for p in paths]} exists")
+        raise TelerehabError(f"rerun merge: none of {[str(p) for p in paths]} can be merged")
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
+    partial = out.with_name(out.name + ".partial")
     with tempfile.TemporaryDirectory(prefix="telerehab-rbl-") as tmp:
         extra = [save_blueprint(Path(tmp) / "telerehab.rbl")] if blueprint else []
-        cmd = [*rerun_cli(), "rrd", "merge", "-o", str(out), *map(str, inputs), *map(str, extra)]
+        cmd = [*rerun_cli(), "rrd", "merge", "-o", str(partial), *map(str, [*inputs, *extra])]
         try:
             done = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s)
         except subprocess.TimeoutExpired as exc:
+            partial.unlink(missing_ok=True)
             raise TelerehabError(f"rerun rrd merge timed out after {timeout_s:g} s") from exc
     if done.returncode != 0:
+        partial.unlink(missing_ok=True)
         raise TelerehabError(
             f"rerun rrd merge failed (exit {done.returncode}): {done.stderr.strip()[-2000:]}"
         )
+    partial.replace(out)
     log.info("merged %d recording files into %s", len(inputs), out)
     return out
 
 
 def merge_role_files(
-    path: Path, roles: Iterable[str], *, remove_parts: bool = False, timeout_s: float = 120.0
+    path: Path,
+    roles: Iterable[str],
+    *,
+    recording_id: str | None = None,
+    remove_parts: bool = False,
+    timeout_s: float = 120.0,
 ) -> Path:
-    """`save=PATH` after a multi-process run: merge `role_path(PATH, r)` for each role into PATH."""
+    """After a multi-process `save=PATH` run: merge `role_path(PATH, r)` of each role into PATH.
+
+    Pass the run's `recording_id_for(session, run_id)` to leave out stale parts;
+    `remove_parts` deletes the parts that were merged (a stale one is left alone).
+    """
     path = Path(path)
-    parts = [role_path(path, r) for r in roles]
+    parts = _mergeable([role_path(path, r) for r in roles], recording_id)
     merge_recordings(parts, path, timeout_s=timeout_s)
     if remove_parts:
         for p in parts:
             p.unlink(missing_ok=True)
     return path
+
+
+def columns_from_rows(rows: Sequence[Sequence[float]], names: Sequence[str]) -> dict[str, Array]:
+    """Rows as `TraceBuffer.take_new()` returns them, as the columns `log_rows` takes."""
+    data = np.asarray(rows, dtype=np.float64).reshape(len(rows), len(names))
+    return {name: data[:, i] for i, name in enumerate(names)}
 
 
 # --------------------------------------------------------------------------- the logger

@@ -139,9 +139,9 @@ class SlaveCore:
             (xm_x, xm_y), (dxm_x, dxm_y), s_x, s_y = self._x_hold, (0.0, 0.0), 0.0, 0.0
         else:
             if before == HOLD:
-                # back from a hold: the reference starts where the arm is, with δ = 0
+                # back from a hold: the reference glides from the hold pose, with δ = 0
                 imp.reset_deviation()
-                self._x_resume = (x, y)
+                self._x_resume = self._x_hold
             ramp = sup.resume_blend(t) if self._x_resume is not None else None
             if ramp is not None:
                 b, db, ddb = ramp
@@ -152,8 +152,9 @@ class SlaveCore:
                 dxM, dyM = b * dxM + db * ox, b * dyM + db * oy
             else:
                 self._x_resume = None
-            Ux, xm_x, dxm_x, _, _, s_x = imp.axis(0, xM, dxM, ddxM, x, dx, fx, dt)
-            Uy, xm_y, dxm_y, _, _, s_y = imp.axis(1, yM, dyM, ddyM, y, dy, fy, dt)
+            adapt = ramp is None
+            Ux, xm_x, dxm_x, _, _, s_x = imp.axis(0, xM, dxM, ddxM, x, dx, fx, dt, adapt)
+            Uy, xm_y, dxm_y, _, _, s_y = imp.axis(1, yM, dyM, ddyM, y, dy, fy, dt, adapt)
             if ramp is not None:
                 K, B, a = self._K_hold, self._B_hold, self._alpha_resume
                 rx, ry = self._x_resume

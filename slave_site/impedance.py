@@ -57,6 +57,8 @@ class AdaptiveImpedance:
 
     __slots__ = (
         "H_hat",
+        "_H_hi",
+        "_H_lo",
         "_gam_zoh",
         "_gamma",
         "_k_f",
@@ -80,6 +82,7 @@ class AdaptiveImpedance:
         self._k_f = cfg.k_f
         self._gamma = cfg.gamma_H
         self._phi, self._gam_zoh = zoh_matrices(cfg.lambda1, cfg.lambda2, dt)
+        self._H_lo, self._H_hi = cfg.H_hat_bounds_kg
         self.H_hat = list(cfg.H_hat0_kg)
         self.delta = [0.0, 0.0]
         self.ddelta = [0.0, 0.0]
@@ -94,8 +97,14 @@ class AdaptiveImpedance:
         dxs: float,
         fe: float,
         dt: float,
+        adapt: bool = True,
     ) -> AxisOutput:
-        """Evaluate the law on axis i, then advance δ (exact ZOH in f_e) and Ĥ (Euler)."""
+        """Evaluate the law on axis i, then advance δ (exact ZOH in f_e) and Ĥ (Euler).
+
+        Ĥ is projected onto its bounds (standard robust adaptation: V̇ ≤ -λHs² still holds
+        for a true H inside them) and frozen when `adapt` is false: while the command is not
+        Ĥv (a resume blend), v·s says nothing about the inertia.
+        """
         d, dd = self.delta[i], self.ddelta[i]
         u_ref = self._k_f * fe
         dddelta = self._neg_lambda1 * dd - self._lambda2 * d + u_ref
@@ -105,7 +114,9 @@ class AdaptiveImpedance:
         s = de + self._lam * e
         H_hat = self.H_hat[i]
         U = H_hat * v - fe
-        self.H_hat[i] = H_hat - dt * self._gamma * v * s
+        if adapt:
+            H_new = H_hat - dt * self._gamma * v * s
+            self.H_hat[i] = min(self._H_hi, max(self._H_lo, H_new))
         p11, p12, p21, p22 = self._phi
         g1, g2 = self._gam_zoh
         self.delta[i] = p11 * d + p12 * dd + g1 * u_ref

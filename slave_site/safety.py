@@ -57,7 +57,9 @@ class Supervisor:
     __slots__ = (
         "_cfg",
         "_dt",
+        "_f_prev",
         "_good_s",
+        "_yield_now",
         "_stop_requested",
         "hold_since_s",
         "resume_since_s",
@@ -76,6 +78,9 @@ class Supervisor:
         self.resume_since_s: float | None = None
         self._good_s = 0.0
         self._stop_requested = False
+        self._f_prev: float | None = None
+        # a force hold yields at once instead of ramping the force compensation out
+        self._yield_now = False
 
     def request_stop(self) -> None:
         """Shutdown: hold now, then stop once the hold has ramped the force down."""
@@ -97,24 +102,29 @@ class Supervisor:
             self.hold_since_s = t
             self.resume_since_s = None
             self._good_s = 0.0
+            self._yield_now = reason == "force"
         elif state in (RUN, DEGRADED) and self.state == HOLD:
             self.resume_since_s = t
             self.hold_since_s = None
         self.state = state
 
-    def limit_reason(self, x: float, y: float, dx: float, dy: float, fx: float, fy: float) -> str:
-        """Which limit the measured state approaches ('' when none)."""
+    def limit_reason(
+        self, x: float, y: float, dx: float, dy: float, fx: float, fy: float, f_rate: float = 0.0
+    ) -> str:
+        """Which limit the measured state approaches ('' when none). The force is judged
+        ahead by the time the arm needs to stop, from its measured rate of change."""
         cfg = self._cfg
-        if math.hypot(fx, fy) > cfg.force_hold_fraction * cfg.force_limit_N:
+        # NaN anywhere is a fault, not a state to act on
+        if not all(map(math.isfinite, (x, y, dx, dy, fx, fy))):
+            return "not_finite"
+        ahead = math.hypot(fx, fy) + max(0.0, f_rate) * cfg.force_lookahead_s
+        if ahead > cfg.force_hold_fraction * cfg.force_limit_N:
             return "force"
         if math.hypot(dx, dy) > cfg.speed_limit_mps:
             return "speed"
         r = math.hypot(x, y)
         if not cfg.workspace_m[0] <= r <= cfg.workspace_m[1]:
             return "workspace"
-        # NaN anywhere is a fault, not a state to act on
-        if not all(map(math.isfinite, (x, y, dx, dy, fx, fy))):
-            return "not_finite"
         return ""
 
     def update(
@@ -123,17 +133,20 @@ class Supervisor:
         """The state for this tick."""
         cfg = self._cfg
         state = self.state
+        f = math.hypot(fx, fy)
+        f_rate = 0.0 if self._f_prev is None else (f - self._f_prev) / self._dt
+        self._f_prev = f
         if state == STOPPED:
             pass
         elif self._stop_requested:
             if state != HOLD:
                 self._go(t, HOLD, "stop requested", gap_s)
-            elif self.hold_since_s is not None and t - self.hold_since_s >= cfg.hold_ramp_s:
+            elif self.hold_since_s is not None and t - self.hold_since_s >= cfg.hold_ramp_s - 1e-9:
                 self._go(t, STOPPED, "stop requested", gap_s)
         elif not cfg.enabled:
             pass
         elif state in (RUN, DEGRADED):
-            reason = self.limit_reason(x, y, dx, dy, fx, fy)
+            reason = self.limit_reason(x, y, dx, dy, fx, fy, f_rate)
             if reason:
                 self._go(t, HOLD, reason, gap_s)
             elif gap_s > cfg.watchdog_s:
@@ -173,7 +186,7 @@ class Supervisor:
         cfg = self._cfg
         since = t - (self.hold_since_s if self.hold_since_s is not None else t)
         w = min(1.0, since / cfg.hold_blend_s)
-        alpha = max(0.0, 1.0 - since / cfg.hold_ramp_s)
+        alpha = 0.0 if self._yield_now else max(0.0, 1.0 - since / cfg.hold_ramp_s)
         return w, alpha
 
     def summary(self) -> dict[str, object]:

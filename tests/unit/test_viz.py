@@ -304,13 +304,20 @@ def test_two_processes_share_one_recording_and_merge(tmp_path: Path) -> None:
             paths.append(lg.path)
     assert len(ids) == 1
     assert paths == [tmp_path / "run.master.rrd", tmp_path / "run.slave.rrd"]
-    out = merge_role_files(tmp_path / "run.rrd", ["master", "slave", "netem"], remove_parts=True)
+    # a part left over from another run is not merged in
+    with RerunLogger(spec, role="netem", session="lab", run_id="41", wall_clock=False) as lg:
+        lg.log_network("m2s", 0.0, 1.0, 1, 0, 0)
+    roles = ["master", "slave", "netem", "launcher"]  # netem: stale, launcher: no file
+    rid = recording_id_for("lab", "42")
+    out = merge_role_files(tmp_path / "run.rrd", roles, recording_id=rid, remove_parts=True)
     assert not any(p.exists() for p in paths)
+    assert (tmp_path / "run.netem.rrd").exists()  # not this run's: neither merged nor removed
     reader = RrdReader(out)
     [entry] = reader.recordings()
     assert entry.recording_id == recording_id_for("lab", "42")
     assert len(reader.blueprints()) == 1  # added by the merge, not per part
     counts = temporal_rows(out)
+    assert "/network/m2s/latency_ms" not in counts
     for source in ("master", "slave"):
         for p in entity_paths(source):
             assert counts[f"/{p}"] == n, p
@@ -323,6 +330,18 @@ def test_merge_without_inputs_fails(tmp_path: Path) -> None:
 
     with pytest.raises(TelerehabError, match="none of"):
         merge_recordings([tmp_path / "a.rrd"], tmp_path / "out.rrd")
+
+
+def test_columns_from_rows() -> None:
+    from common.traces import TraceBuffer
+    from common.viz import columns_from_rows
+
+    buf = TraceBuffer(("t_s", "q1_rad"))
+    buf.append((0.0, 1.0))
+    buf.append((0.001, 2.0))
+    cols = columns_from_rows(buf.take_new(), buf.columns)
+    assert cols["q1_rad"].tolist() == [1.0, 2.0]
+    assert columns_from_rows([], buf.columns)["t_s"].size == 0
 
 
 def test_blueprint_is_saved_as_rbl(tmp_path: Path) -> None:
