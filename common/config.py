@@ -304,8 +304,13 @@ class SafetyConfig:
             "max_sample_age_s",
         ):
             _positive("safety", name, getattr(self, name))
-        for name in ("degraded_gap_s", "resume_after_s", "hold_stiffness_N_per_m", "force_lookahead_s",
-                     "hold_damping_Ns_per_m"):  # fmt: skip
+        for name in (
+            "degraded_gap_s",
+            "resume_after_s",
+            "hold_stiffness_N_per_m",
+            "hold_damping_Ns_per_m",
+            "force_lookahead_s",
+        ):
             _non_negative("safety", name, getattr(self, name))
         for name in ("force_hold_fraction", "resume_force_fraction"):
             v = getattr(self, name)
