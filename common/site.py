@@ -223,11 +223,11 @@ class Site:
         wall_start = time.perf_counter()
         session = open_session(opts.zenoh)
         try:
-            out_pub = session.declare_publisher(
-                self._out_key, congestion_control=zenoh.CongestionControl.BLOCK
-            )
-            status_pub = session.declare_publisher(self.keys.status(self.role))
             lockstep = opts.clock == "lockstep"
+            # lockstep must not lose a sample; a realtime loop must never wait for the network
+            congestion = zenoh.CongestionControl.BLOCK if lockstep else zenoh.CongestionControl.DROP
+            out_pub = session.declare_publisher(self._out_key, congestion_control=congestion)
+            status_pub = session.declare_publisher(self.keys.status(self.role))
             relay = not opts.direct
             if lockstep:
                 self._lockstep = _Lockstep(self, out_pub, status_pub, n_ticks, relay)

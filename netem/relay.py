@@ -229,7 +229,8 @@ class Relay:
         error = None
         session = open_session(opts.zenoh)
         try:
-            block = zenoh.CongestionControl.BLOCK
+            # lockstep must not lose a sample; in realtime a stalled peer must not stall us
+            block = zenoh.CongestionControl.BLOCK if lockstep else zenoh.CongestionControl.DROP
             self._pubs = {
                 "m2s": session.declare_publisher(self.keys.m2s_rx, congestion_control=block),
                 "s2m": session.declare_publisher(self.keys.s2m_rx, congestion_control=block),
