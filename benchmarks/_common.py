@@ -339,8 +339,15 @@ def latency_us(rec: dict[str, np.ndarray], warmup: int) -> np.ndarray:
 def summary(x: np.ndarray) -> dict[str, float]:
     """n, p50, p90, p99, p99.9, max and mean of samples."""
     if x.size == 0:
-        return {"n": 0, "p50": np.nan, "p90": np.nan, "p99": np.nan, "p999": np.nan,
-                "max": np.nan, "mean": np.nan}  # fmt: skip
+        return {
+            "n": 0,
+            "p50": np.nan,
+            "p90": np.nan,
+            "p99": np.nan,
+            "p999": np.nan,
+            "max": np.nan,
+            "mean": np.nan,
+        }
     p50, p90, p99, p999 = np.percentile(x, [50, 90, 99, 99.9])
     return {
         "n": int(x.size),
@@ -354,7 +361,7 @@ def summary(x: np.ndarray) -> dict[str, float]:
 
 
 def spread(values: Sequence[float]) -> str:
-    """"median [min-max]" of per-round figures."""
+    """ "median [min-max]" of per-round figures."""
     v = [x for x in values if x == x]
     if not v:
         return "n/a"
@@ -636,7 +643,10 @@ class _Record:
         with self.lock:
             if phase not in self.seq:
                 self.seq[phase], self.t_send[phase], self.t_recv[phase] = (
-                    array("q"), array("q"), array("q"))  # fmt: skip
+                    array("q"),
+                    array("q"),
+                    array("q"),
+                )
             self.seq[phase].append(msg.seq)
             self.t_send[phase].append(msg.t_send_ns)
             self.t_recv[phase].append(t_recv)

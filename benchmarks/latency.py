@@ -129,8 +129,10 @@ def main(argv: list[str] | None = None) -> int:
             print(f"round {r + 1}/{args.rounds} done ({time.perf_counter() - started:.0f} s)")
     wall = time.perf_counter() - started
     print()
-    print(f"one-way latency [µs], {args.samples} samples per phase after {args.warmup} warm-up, "
-          f"{args.rounds} rounds: median over rounds [min-max]")  # fmt: skip
+    print(
+        f"one-way latency [µs], {args.samples} samples per phase after {args.warmup} warm-up, "
+        f"{args.rounds} rounds: median over rounds [min-max]"
+    )
     print(f"{'stack':<15}{'spacing':<8}" + "".join(f"{q:>18}" for q in QUANTS) + f"{'max':>20}")
     for s in names:
         for sp in SPACINGS:
@@ -147,8 +149,7 @@ def main(argv: list[str] | None = None) -> int:
             for sp in SPACINGS:
                 ratios[s][sp] = {
                     q: [
-                        a[q] / b[q]
-                        for a, b in zip(results[s][sp], results["udp"][sp], strict=True)
+                        a[q] / b[q] for a, b in zip(results[s][sp], results["udp"][sp], strict=True)
                     ]
                     for q in ("p50", "p99")
                 }
@@ -163,15 +164,21 @@ def main(argv: list[str] | None = None) -> int:
         b2b = results["zenoh"]["b2b"]
         p50 = float(np.median([x["p50"] for x in b2b]))
         p99 = float(np.median([x["p99"] for x in b2b]))
-        print(f"  back to back p50 {p50:.0f} µs (target <= {TARGET_B2B_P50_US:.0f}): "
-              f"{'met' if p50 <= TARGET_B2B_P50_US else 'NOT met'}")  # fmt: skip
-        print(f"  back to back p99 {p99:.0f} µs (target <= {TARGET_B2B_P99_US:.0f}): "
-              f"{'met' if p99 <= TARGET_B2B_P99_US else 'NOT met'}")  # fmt: skip
+        print(
+            f"  back to back p50 {p50:.0f} µs (target <= {TARGET_B2B_P50_US:.0f}): "
+            f"{'met' if p50 <= TARGET_B2B_P50_US else 'NOT met'}"
+        )
+        print(
+            f"  back to back p99 {p99:.0f} µs (target <= {TARGET_B2B_P99_US:.0f}): "
+            f"{'met' if p99 <= TARGET_B2B_P99_US else 'NOT met'}"
+        )
         if "zenoh" in ratios:
             for sp in SPACINGS:
                 r = float(np.median(ratios["zenoh"][sp]["p50"]))
-                print(f"  ratio p50 {sp} {r:.2f} (target <= {TARGET_RATIO:.0f}): "
-                      f"{'met' if r <= TARGET_RATIO else 'NOT met'}")  # fmt: skip
+                print(
+                    f"  ratio p50 {sp} {r:.2f} (target <= {TARGET_RATIO:.0f}): "
+                    f"{'met' if r <= TARGET_RATIO else 'NOT met'}"
+                )
     print(cpu.report())
     print(f"wall {wall:.0f} s")
     if args.json:

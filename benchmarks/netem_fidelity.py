@@ -127,9 +127,7 @@ def run_case(spec_text: str, args: argparse.Namespace, phase: int) -> dict[str, 
     expected = int(np.count_nonzero(model_delays_ns(spec, args.seed, n) >= 0))
     with Children() as children:
         stack = ZenohStack(children, spec_text or "floor", m2s=spec_text, seed=args.seed)
-        rec = stack.run_phase(
-            phase, f"period:{PERIOD_NS}", n, expected=expected, drain_s=drain_s
-        )
+        rec = stack.run_phase(phase, f"period:{PERIOD_NS}", n, expected=expected, drain_s=drain_s)
     return rec
 
 
@@ -152,8 +150,11 @@ def main(argv: list[str] | None = None) -> int:
     with CpuSampler() as cpu:
         for i, case in enumerate(["", *cases]):
             records[case] = run_case(case, args, i + 1)
-            print(f"  case {case or 'floor'!r}: {len(records[case]['seq'])} of {n} received "
-                  f"({time.perf_counter() - started:.0f} s)", flush=True)  # fmt: skip
+            print(
+                f"  case {case or 'floor'!r}: {len(records[case]['seq'])} of {n} received "
+                f"({time.perf_counter() - started:.0f} s)",
+                flush=True,
+            )
     wall = time.perf_counter() - started
 
     floor = records[""]
@@ -164,8 +165,10 @@ def main(argv: list[str] | None = None) -> int:
     out: dict[str, object] = {"floor_us": fs, "delay": {}, "loss": {}}
     print()
     print(f"seed {args.seed}, {args.samples} messages per case after {args.warmup} warm-up, 1 kHz")
-    print(f"floor (zero impairment, same run): one-way p50 {fs['p50']:.0f} µs, p99 "
-          f"{fs['p99']:.0f} µs, max {fs['max']:.0f} µs; subtracted: p50")  # fmt: skip
+    print(
+        f"floor (zero impairment, same run): one-way p50 {fs['p50']:.0f} µs, p99 "
+        f"{fs['p99']:.0f} µs, max {fs['max']:.0f} µs; subtracted: p50"
+    )
 
     delay_cases = [c for c in cases if parse_netem(c).delay_ns > 0]
     if delay_cases:
@@ -214,10 +217,14 @@ def main(argv: list[str] | None = None) -> int:
             "sampling_noise_max_abs_dq_ms": noise,
         }
     if delay_cases:
-        print("  Δpq = measured − model quantile; per-message error = measured − that message's "
-              "model delay − floor p50;")  # fmt: skip
-        print(f"  noise = max|Δ| of a {args.samples}-draw model against a 10^6-draw model "
-              "(what an independent draw alone would give)")  # fmt: skip
+        print(
+            "  Δpq = measured − model quantile; per-message error = measured − that message's "
+            "model delay − floor p50;"
+        )
+        print(
+            f"  noise = max|Δ| of a {args.samples}-draw model against a 10^6-draw model "
+            "(what an independent draw alone would give)"
+        )
 
     loss_cases = [
         c
@@ -227,8 +234,10 @@ def main(argv: list[str] | None = None) -> int:
     if loss_cases:
         print()
         print("loss: delivered fraction of the messages after the warm-up")
-        print(f"{'spec':<26}{'config mean':>12}{'σ':>8}{'delivered':>10}{'expected':>10}"
-              f"{'z':>7}{'≤3σ':>5}{'pattern = model':>17}{'p50 µs':>8}")  # fmt: skip
+        print(
+            f"{'spec':<26}{'config mean':>12}{'σ':>8}{'delivered':>10}{'expected':>10}"
+            f"{'z':>7}{'≤3σ':>5}{'pattern = model':>17}{'p50 µs':>8}"
+        )
     for case in loss_cases:
         spec = parse_netem(case)
         rec = records[case]

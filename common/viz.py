@@ -643,10 +643,15 @@ class RerunLogger:
         rec.set_log_tick_enabled(False)
         blueprint = make_blueprint()
         spec = self.spec
+        # spawn/connect: the blueprint is sent after connecting, as data. Given to
+        # connect_grpc(default_blueprint=…) it blocks the caller for as long as no viewer
+        # listens at the URL (rerun-sdk 0.41); without it the connect waits at most ~5 s.
         if spec.mode == "spawn":
-            rec.spawn(default_blueprint=blueprint)
+            rec.spawn()
+            rec.send_blueprint(blueprint, make_active=False, make_default=True)
         elif spec.mode == "connect":
-            rec.connect_grpc(spec.url or DEFAULT_URL, default_blueprint=blueprint)
+            rec.connect_grpc(spec.url or DEFAULT_URL)
+            rec.send_blueprint(blueprint, make_active=False, make_default=True)
         elif spec.mode == "serve":
             self.server_url = rec.serve_grpc(
                 grpc_port=spec.port or DEFAULT_GRPC_PORT, default_blueprint=blueprint
@@ -716,7 +721,10 @@ class RerunLogger:
             try:
                 if rec is not None:
                     self._drain()
-                    rec.flush(timeout_sec=timeout_s)
+                    try:
+                        rec.flush(timeout_sec=timeout_s)
+                    except RuntimeError as exc:  # a viewer/proxy that never answered
+                        log.warning("rerun: %s could not flush its recording: %s", self.role, exc)
                     rec.disconnect()
             finally:
                 self._closed = True

@@ -1,0 +1,893 @@
+"""Timing of whole runs: realtime deadline misses and stalls (and their cause), lockstep speed.
+
+    python benchmarks/run_timing.py [--parts realtime,loops,lockstep] [--duration 20]
+                                    [--loop-seconds 6] [--keep DIR] [--json FILE]
+
+realtime: `python -m common.cli run --clock realtime --duration 20 --quiet --no-figures`;
+    prints per site the deadline-miss rate (target < 0.1 %), period jitter (p99 target
+    < 500 µs), wake-up lateness, work time and the stalls (tick, late_ms). Then explains every
+    stall from the outside, without touching the sites' code: a `sitecustomize.py` put on
+    PYTHONPATH for the run records, inside each process, every garbage collection
+    (`gc.callbacks`: start, duration, generation) and every trace flush
+    (`Site._flush_trace`); while the run goes, this script samples the main thread's
+    `/proc/PID/task/PID/schedstat` of each site (time runnable but waiting for a CPU) and
+    the machine's `/proc/stat`. Each stall (a run of ticks that woke > 5 ms late) is matched
+    with what overlapped the gap before its first late tick: a flush, a GC pass, run-queue
+    wait (preempted: the CPUs were busy elsewhere), and whether the other site stalled at
+    the same moment (a machine-wide cause).
+loops: stand-alone 1 kHz loops, each a fresh process for a few seconds, that run the
+    master site's realtime tick exactly as `Site._run_realtime` does (Pacer, outgoing,
+    receive, step, flush every 1000 ticks) with one thing changed at a time: trace flush
+    on/off, a Zenoh session that publishes at 1 kHz to a peer process that publishes back
+    (callback → queue, as the site) on/off, `gc.disable()`, `gc.freeze()`.
+lockstep: `python -m common.cli run --clock lockstep --duration 20` wall time and real-time
+    factor (target >= 2x), once plain and once instrumented, where the instrumentation
+    times the Python work per tick in each process (the sites' Zenoh callbacks with their
+    step/receive/publish, the relay's tick arrival), so that the rest of the tick is
+    network round trip and wake-ups.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import gc
+import json
+import os
+import shutil
+import sys
+import tempfile
+import threading
+import time
+from array import array
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _common import (
+    BENCH_READY,
+    REPO,
+    Children,
+    CpuSampler,
+    free_tcp_port,
+    machine_note,
+    other_processes_cpu,
+)
+
+STALL_MS = 5.0
+TARGET_MISS_RATE = 0.001
+TARGET_JITTER_P99_US = 500.0
+TARGET_RTF = 2.0
+LOOP_VARIANTS = (
+    "core",
+    "core+flush",
+    "core+zenoh",
+    "site",
+    "site+gc.disable",
+    "site+gc.freeze",
+)
+
+# Installed as sitecustomize.py (PYTHONPATH) for the runs: records GC passes and selected
+# calls in arrays (no Python objects per event, so it does not feed the GC it watches) and
+# writes them as JSON at exit. Active only in the three telerehab processes.
+INSTRUMENT = r'''
+"""benchmarks/run_timing.py instrumentation: GC passes and timed calls, dumped at exit."""
+import atexit, gc, json, os, sys, time
+from array import array
+
+_dir = os.environ.get("BENCH_INSTRUMENT_DIR")
+_argv = list(getattr(sys, "orig_argv", []))
+_role = next((r for m, r in (("master_site", "master"), ("slave_site", "slave"),
+                             ("netem", "netem")) if m in _argv), None)
+if _dir and _role:
+    _clock = time.monotonic_ns
+    _gc_t0 = [0]
+    _gc = {"start": array("q"), "dur": array("q"), "gen": array("q"), "collected": array("q"),
+           "thread_main": array("q")}
+    _main = __import__("threading").main_thread
+
+    def _on_gc(phase, info):
+        if phase == "start":
+            _gc_t0[0] = _clock()
+            return
+        t0 = _gc_t0[0]
+        _gc["start"].append(t0)
+        _gc["dur"].append(_clock() - t0)
+        _gc["gen"].append(info["generation"])
+        _gc["collected"].append(info["collected"])
+        _gc["thread_main"].append(int(__import__("threading").current_thread() is _main()))
+
+    gc.callbacks.append(_on_gc)
+    _calls = {}
+
+    def _wrap(cls, name, label):
+        func = getattr(cls, name)
+        starts, durs = array("q"), array("q")
+        _calls[label] = (starts, durs)
+
+        def timed(*a, **kw):
+            t0 = _clock()
+            try:
+                return func(*a, **kw)
+            finally:
+                starts.append(t0)
+                durs.append(_clock() - t0)
+
+        timed.__wrapped__ = func
+        setattr(cls, name, timed)
+
+    if _role in ("master", "slave"):
+        import common.site as _site
+        _wrap(_site.Site, "_flush_trace", "flush")
+        if os.environ.get("BENCH_INSTRUMENT_CALLS"):
+            if _role == "master":
+                from master_site.core import MasterCore as _Core
+            else:
+                from slave_site.core import SlaveCore as _Core
+            _wrap(_site._Lockstep, "on_data", "on_data")
+            _wrap(_site._Lockstep, "on_grant", "on_grant")
+            _wrap(_site.Site, "_publish_state", "publish_state")
+            _wrap(_Core, "step", "step")
+            _wrap(_Core, "receive", "receive")
+    elif os.environ.get("BENCH_INSTRUMENT_CALLS"):
+        import netem.relay as _relay
+        _wrap(_relay.Relay, "_lockstep_arrival", "lockstep_arrival")
+        _wrap(_relay.Relay, "_forward", "forward")
+
+    def _dump():
+        out = {"role": _role, "pid": os.getpid(),
+               "gc": {k: list(v) for k, v in _gc.items()},
+               "calls": {k: {"start": list(s), "dur": list(d)} for k, (s, d) in _calls.items()}}
+        with open(os.path.join(_dir, f"{_role}-{os.getpid()}.json"), "w") as f:
+            json.dump(out, f)
+
+    atexit.register(_dump)
+'''
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        description="Realtime deadline misses, jitter and stalls of `telerehab run` (with the "
+        "stalls' causes: GC, trace flush, CPU contention), stand-alone 1 kHz loop A/B "
+        "experiments, and the lockstep run's speed with its per-tick breakdown.",
+    )
+    p.add_argument(
+        "--parts",
+        default="realtime,loops,lockstep",
+        help="comma list of realtime, loops, lockstep (default: %(default)s)",
+    )
+    p.add_argument("--duration", type=float, default=20.0, help="simulated seconds per run")
+    p.add_argument("--loop-seconds", type=float, default=6.0, help="seconds per loop variant")
+    p.add_argument(
+        "--loop-variants",
+        default=",".join(LOOP_VARIANTS),
+        help="comma list of loop variants (default: %(default)s)",
+    )
+    p.add_argument("--keep", metavar="DIR", help="keep the runs' outputs in DIR")
+    p.add_argument("--json", metavar="FILE", help="also write every figure as JSON here")
+    # internal: the stand-alone loop and its Zenoh peer
+    p.add_argument("--loop-worker", metavar="VARIANT", help=argparse.SUPPRESS)
+    p.add_argument("--peer-worker", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--endpoint", help=argparse.SUPPRESS)
+    return p
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def load_timing(path: Path) -> dict[str, np.ndarray]:
+    import pyarrow.parquet as pq
+
+    t = pq.read_table(path)
+    return {c: t.column(c).to_numpy().astype(np.int64) for c in t.column_names}
+
+
+def stall_runs(timing: dict[str, np.ndarray], stall_ms: float = STALL_MS) -> list[dict[str, Any]]:
+    """Runs of ticks that woke more than stall_ms late (as TickTiming.summary). For each, the
+    window in which the loop fell behind: from the start of the last tick that woke on time
+    (< 1 ms late) to the start of the next one, so that it holds that tick's work, what ran
+    after it (flush, status) and the sleep."""
+    start, end, deadline = timing["start_ns"], timing["end_ns"], timing["deadline_ns"]
+    period = int(np.median(np.diff(deadline))) if deadline.size > 1 else 1_000_000
+    late = start - deadline
+    idx = np.flatnonzero(late > stall_ms * 1e6)
+    if idx.size == 0:
+        return []
+    runs = np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1)
+    out = []
+    for r in runs:
+        k = int(r[0])
+        j = k
+        while j > 0 and late[j - 1] > 1e6:
+            j -= 1
+        lo = int(start[j - 1]) if j > 0 else int(deadline[0])
+        hi = int(start[j])
+        out.append(
+            {
+                "tick": k,
+                "late_ms": float(late[r].max() / 1e6),
+                "ticks": int(r.size),
+                "window": (lo, hi),
+                # how much longer than one period the window was
+                "excess_ms": (hi - lo - period) / 1e6,
+                "prev_work_ms": float((end[j - 1] - start[j - 1]) / 1e6) if j > 0 else 0.0,
+            }
+        )
+    return out
+
+
+def overlaps(starts: np.ndarray, durs: np.ndarray, lo: int, hi: int) -> np.ndarray:
+    """Indices of the events [start, start + dur] that overlap [lo, hi]."""
+    return np.flatnonzero((starts <= hi) & (starts + durs >= lo))
+
+
+class SchedSampler:
+    """Samples schedstat (time on a CPU, time runnable waiting for one) of the threads of a
+    launcher's children, by role: the main thread, and the sum over the other threads."""
+
+    ROLES: ClassVar[dict[str, str]] = {
+        "master_site": "master",
+        "slave_site": "slave",
+        "netem": "netem",
+    }
+
+    def __init__(self, parent_pid: int, period_s: float = 0.005) -> None:
+        self.parent = parent_pid
+        self.period_s = period_s
+        self.pids: dict[str, int] = {}
+        self.tids: dict[str, list[int]] = {}
+        # per role: time, main run, main wait, others' run, others' wait [ns]
+        self.series: dict[str, tuple[array[int], ...]] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _discover(self) -> None:
+        for p in Path("/proc").iterdir():
+            if not p.name.isdigit() or int(p.name) in self.pids.values():
+                continue
+            with contextlib.suppress(OSError, ValueError):
+                stat = (p / "stat").read_text()
+                ppid = int(stat[stat.rindex(")") + 2 :].split()[1])
+                if ppid != self.parent:
+                    continue
+                cmd = (p / "cmdline").read_bytes().split(b"\0")
+                for c in cmd:
+                    role = self.ROLES.get(c.decode(errors="replace"))
+                    if role:
+                        self.pids[role] = int(p.name)
+                        self.series[role] = tuple(array("q") for _ in range(5))
+
+    def _refresh_tids(self) -> None:
+        for role, pid in self.pids.items():
+            with contextlib.suppress(OSError, ValueError):
+                self.tids[role] = sorted(int(t.name) for t in Path(f"/proc/{pid}/task").iterdir())
+
+    def _run(self) -> None:
+        n = 0
+        while not self._stop.is_set():
+            if len(self.pids) < 3 and n % 20 == 0:
+                self._discover()
+            if n % 20 == 0:
+                self._refresh_tids()
+            n += 1
+            t = time.monotonic_ns()
+            for role, pid in self.pids.items():
+                main_run = main_wait = run = wait = 0
+                for tid in self.tids.get(role, [pid]):
+                    with contextlib.suppress(OSError, ValueError):
+                        r, w, _ = Path(f"/proc/{pid}/task/{tid}/schedstat").read_text().split()
+                        if tid == pid:
+                            main_run, main_wait = int(r), int(w)
+                        else:
+                            run += int(r)
+                            wait += int(w)
+                for a, v in zip(
+                    self.series[role], (t, main_run, main_wait, run, wait), strict=True
+                ):
+                    a.append(v)
+            self._stop.wait(self.period_s)
+
+    def __enter__(self) -> SchedSampler:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def over(self, role: str, lo: int, hi: int) -> dict[str, float] | None:
+        """Over the samples spanning [lo, hi]: the span and, for the main thread and the
+        other threads, the time they ran and waited on the run queue [ms]. The other threads'
+        sum can jump when a thread appears or ends; it is only a hint."""
+        if role not in self.series or len(self.series[role][0]) < 2:
+            return None
+        cols = [np.frombuffer(a, dtype=np.int64) for a in self.series[role]]
+        t = cols[0]
+        a = max(int(np.searchsorted(t, lo, side="right")) - 1, 0)
+        b = min(int(np.searchsorted(t, hi, side="left")), len(t) - 1)
+        if b <= a:
+            return None
+        d = [float((c[b] - c[a]) / 1e6) for c in cols]
+        return {"span": d[0], "ran": d[1], "runq": d[2], "others_ran": d[3], "others_runq": d[4]}
+
+
+def read_instrumentation(folder: Path) -> dict[str, dict[str, Any]]:
+    out = {}
+    for f in folder.glob("*.json"):
+        d = json.loads(f.read_text())
+        out[d["role"]] = d
+    return out
+
+
+def run_cli(
+    out: Path, clock: str, duration: float, instrument: Path | None, calls: bool
+) -> tuple[float, SchedSampler | None, str]:
+    """One `python -m common.cli run`; its wall time [s] (command start to exit)."""
+    env = {}
+    if instrument is not None:
+        instrument.mkdir(parents=True, exist_ok=True)
+        pkg = instrument / "site"
+        pkg.mkdir(exist_ok=True)
+        (pkg / "sitecustomize.py").write_text(INSTRUMENT)
+        env["PYTHONPATH"] = os.pathsep.join(
+            [str(pkg), str(REPO), *filter(None, [os.environ.get("PYTHONPATH")])]
+        )
+        env["BENCH_INSTRUMENT_DIR"] = str(instrument)
+        if calls:
+            env["BENCH_INSTRUMENT_CALLS"] = "1"
+    cmd = [sys.executable, "-m", "common.cli", "run", "--clock", clock]
+    cmd += ["--duration", str(duration), "--quiet", "--no-figures", "--out", str(out)]
+    cmd += ["--session", f"timing{os.getpid()}"]
+    with Children() as children:
+        t0 = time.perf_counter()
+        child = children.start(f"run {clock}", cmd, env=env)
+        sampler = SchedSampler(child.popen.pid) if clock == "realtime" else None
+        with sampler if sampler is not None else contextlib.nullcontext():
+            code = child.popen.wait(duration * 5 + 120)
+        wall = time.perf_counter() - t0
+        child._reader.join(5)
+        if code != 0:
+            raise RuntimeError(f"telerehab run ({clock}) exited {code}:\n{child.tail(30)}")
+        return wall, sampler, "\n".join(child.lines)
+
+
+# --------------------------------------------------------------------------- realtime
+
+
+def part_realtime(args: argparse.Namespace, work: Path, out: dict[str, Any]) -> None:
+    print(
+        "== realtime: python -m common.cli run --clock realtime "
+        f"--duration {args.duration:g} --quiet --no-figures"
+    )
+    run_dir, instr = work / "realtime", work / "realtime-instr"
+    with CpuSampler() as cpu:
+        wall, sched, _ = run_cli(run_dir, "realtime", args.duration, instr, calls=False)
+    assert sched is not None
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    inst = read_instrumentation(instr)
+    cpu_series = cpu.series()
+    print(f"wall {wall:.1f} s (command); {cpu.report()}")
+    res: dict[str, Any] = {"wall_s": wall, "cpu": cpu.report(), "sites": {}}
+    timings = {r: load_timing(run_dir / r / f"{r}_timing.parquet") for r in ("master", "slave")}
+    runs = {r: stall_runs(timings[r]) for r in timings}
+    print(
+        f"{'site':<7}{'miss rate':>10}{'jitter p50/p99/max µs':>26}{'late p50/p99/max µs':>26}"
+        f"{'work p50/p99 µs':>17}{'stalls':>7}"
+    )
+    for role in ("master", "slave"):
+        t = metrics["timing"]["sites"][role]
+        j, w, wk = t["period_jitter_us"], t["wake_lateness_us"], t["work_us"]
+        print(
+            f"{role:<7}{100 * t['deadline_miss_rate']:>9.3f}%"
+            f"{j['p50']:>9.0f}{j['p99']:>8.0f}{j['max']:>9.0f}"
+            f"{w['p50']:>9.0f}{w['p99']:>8.0f}{w['max']:>9.0f}"
+            f"{wk['p50']:>9.0f}{wk['p99']:>8.0f}{t['stall_count']:>7}"
+        )
+        res["sites"][role] = {k: t[k] for k in t if k != "stalls"} | {"stalls": t["stalls"]}
+    for role in ("master", "slave"):
+        t = metrics["timing"]["sites"][role]
+        ok_m = t["deadline_miss_rate"] < TARGET_MISS_RATE
+        ok_j = t["period_jitter_us"]["p99"] < TARGET_JITTER_P99_US
+        print(
+            f"  {role}: miss rate target < 0.1 % {'met' if ok_m else 'NOT met'}; "
+            f"jitter p99 target < 500 µs {'met' if ok_j else 'NOT met'}"
+        )
+    print()
+    print(
+        f"stalls (ticks woken > {STALL_MS:g} ms late); in the window where the loop fell behind "
+        "(start of the last on-time tick to the next start; excess = window - 1 ms): flush and "
+        "GC time; over the schedstat samples spanning it (span, every 5 ms): the main thread's "
+        "time running and waiting for a CPU, the same summed over the process's other threads "
+        "(Zenoh's) [ms]; other = the other site stalled then too"
+    )
+    print(
+        f"{'site':<7}{'tick':>6}{'late ms':>8}{'excess':>7}{'flush':>7}{'GC (gen:ms)':>16}"
+        f"{'span':>6}{'ran':>6}{'runq':>6}{'thr ran':>8}{'thr rq':>7}{'other':>6}{'CPU%':>5}"
+        "  cause"
+    )
+    causes: dict[str, dict[str, int]] = {}
+    for role in ("master", "slave"):
+        other = "slave" if role == "master" else "master"
+        d = inst.get(role, {"gc": {}, "calls": {}})
+        gs = np.asarray(d["gc"].get("start", []), dtype=np.int64)
+        gd = np.asarray(d["gc"].get("dur", []), dtype=np.int64)
+        gg = np.asarray(d["gc"].get("gen", []), dtype=np.int64)
+        fl = d["calls"].get("flush", {"start": [], "dur": []})
+        fs = np.asarray(fl["start"], dtype=np.int64)
+        fd = np.asarray(fl["dur"], dtype=np.int64)
+        causes[role] = {}
+        rows = []
+        for s in runs[role]:
+            lo, hi = s["window"]
+            gap_ms = s["excess_ms"]
+            f_i = overlaps(fs, fd, lo, hi)
+            g_i = overlaps(gs, gd, lo, hi)
+            flush_ms = float(fd[f_i].sum() / 1e6) if f_i.size else 0.0
+            gc_ms = float(gd[g_i].sum() / 1e6) if g_i.size else 0.0
+            gc_txt = ",".join(f"{gg[i]}:{gd[i] / 1e6:.1f}" for i in g_i if gd[i] > 2e5) or "-"
+            nan = float("nan")
+            sc = sched.over(role, lo, hi) or dict.fromkeys(
+                ("span", "ran", "runq", "others_ran", "others_runq"), nan
+            )
+            ran, runq = sc["ran"], sc["runq"]
+            o_lo, o_hi = lo - 2_000_000, hi + 2_000_000
+            other_stalled = any(
+                a <= o_hi and b >= o_lo for a, b in (x["window"] for x in runs[other])
+            )
+            m = (cpu_series["t_ns"] >= lo) & (cpu_series["t_ns"] <= hi + 100_000_000)
+            busy = float(cpu_series["busy_pct"][m][:2].mean()) if m.any() else float("nan")
+            tags = []
+            if flush_ms > 0.3 * gap_ms:
+                tags.append("flush")
+            if gc_ms > 0.3 * gap_ms:
+                tags.append("gc")
+            if runq > 0.3 * gap_ms:
+                tags.append("preempted")
+            if not tags:
+                # the main thread neither ran nor waited for a CPU: it was blocked (on the
+                # GIL held by another thread, or in a call)
+                if ran + runq < 0.5 * gap_ms:
+                    if sc["others_runq"] > 0.3 * gap_ms:
+                        tags.append("blocked (other threads preempted)")
+                    elif sc["others_ran"] > 0.3 * gap_ms:
+                        tags.append("blocked (other threads ran)")
+                    else:
+                        tags.append("blocked")
+                elif ran > 0.5 * gap_ms:
+                    tags.append("busy main thread")
+                else:
+                    tags.append("unexplained")
+            if other_stalled:
+                tags.append("other site too")
+            cause = "+".join(tags)
+            causes[role][cause] = causes[role].get(cause, 0) + 1
+            rows.append(
+                {
+                    "tick": s["tick"],
+                    "late_ms": s["late_ms"],
+                    "gap_ms": gap_ms,
+                    "flush_ms": flush_ms,
+                    "gc_ms": gc_ms,
+                    "sched_ms": sc,
+                    "other_site": other_stalled,
+                    "cpu_busy_pct": busy,
+                    "cause": cause,
+                }
+            )
+            print(
+                f"{role:<7}{s['tick']:>6}{s['late_ms']:>8.1f}{gap_ms:>7.1f}{flush_ms:>7.1f}"
+                f"{gc_txt:>16}{sc['span']:>6.1f}{ran:>6.1f}{runq:>6.1f}"
+                f"{sc['others_ran']:>8.1f}{sc['others_runq']:>7.1f}"
+                f"{'yes' if other_stalled else 'no':>6}{busy:>5.0f}  {cause}"
+            )
+        res["sites"][role]["stall_analysis"] = rows
+        # GC and flush overall
+        if gd.size:
+            per_gen = {
+                int(g): (int((gg == g).sum()), float(gd[gg == g].max() / 1e6))
+                for g in np.unique(gg)
+            }
+        else:
+            per_gen = {}
+        res["sites"][role]["gc"] = {
+            str(k): {"count": v[0], "max_ms": v[1]} for k, v in per_gen.items()
+        }
+        res["sites"][role]["flush_ms"] = [float(x / 1e6) for x in fd]
+    print()
+    for role in ("master", "slave"):
+        g = res["sites"][role]["gc"]
+        f = res["sites"][role]["flush_ms"]
+        gtxt = ", ".join(f"gen{k} {v['count']}x max {v['max_ms']:.2f} ms" for k, v in g.items())
+        ftxt = (
+            (
+                f"{len(f)} flushes: first {f[0]:.1f} ms, median {np.median(f[1:] or f):.1f} ms, "
+                f"max {max(f):.1f} ms"
+            )
+            if f
+            else "no flushes"
+        )
+        print(f"  {role}: GC {gtxt or 'none'}; {ftxt}; stall causes {causes[role]}")
+    relay_gc = inst.get("netem", {}).get("gc", {})
+    if relay_gc:
+        rg = np.asarray(relay_gc["gen"])
+        rd = np.asarray(relay_gc["dur"]) / 1e6
+        print(f"  netem: GC {len(rg)} passes, max {rd.max() if rd.size else 0:.2f} ms")
+    out["realtime"] = res
+
+
+# --------------------------------------------------------------------------- loops
+
+
+def loop_worker(args: argparse.Namespace) -> int:
+    """One stand-alone 1 kHz loop of the master's realtime tick; prints one JSON line."""
+    import queue
+
+    from common.clock import Pacer, TickTiming
+    from common.config import load_config
+    from common.protocol import SlaveState, encode
+    from common.site import make_core
+    from common.tracefile import TraceFile
+
+    variant = args.loop_worker
+    zenoh_on = "zenoh" in variant or variant.startswith("site")
+    flush_on = "flush" in variant or variant.startswith("site")
+    seconds = args.loop_seconds
+    cfg = load_config(None, [f"run.duration_s={seconds + 1.0}"])
+    core = make_core(cfg, "master", time.time_ns())
+    tmp = Path(tempfile.mkdtemp(prefix="bench-loop-"))
+    trace = TraceFile(tmp / "master", core.trace.columns) if flush_on else None
+    inbox: queue.SimpleQueue[bytes] = queue.SimpleQueue()
+    session = pub = None
+    if zenoh_on:
+        import zenoh
+
+        from common.protocol import Keys
+        from common.transport import PeerWatch, ZenohOptions, open_session, wait_matching
+
+        keys = Keys("loop")
+        session = open_session(ZenohOptions(mode="peer", listen=(args.endpoint,)))
+        pub = session.declare_publisher(
+            keys.m2s_tx, congestion_control=zenoh.CongestionControl.BLOCK
+        )
+        status_pub = session.declare_publisher(keys.status("master"))
+        session.declare_subscriber(keys.s2m_tx, lambda s: inbox.put(s.payload.to_bytes()))
+        watch = PeerWatch(session, keys.alive("*"))
+        token = session.liveliness().declare_token(keys.alive("master"))
+        print(f"{BENCH_READY} role=loop", flush=True)
+        watch.wait([keys.alive("slave")], 30.0, "loop")
+        wait_matching([pub], 30.0, "loop")
+    # GC passes, recorded without Python objects
+    g_start, g_dur, g_gen = array("q"), array("q"), array("q")
+    t0 = [0]
+
+    def on_gc(phase: str, info: dict[str, int]) -> None:
+        if phase == "start":
+            t0[0] = time.monotonic_ns()
+        else:
+            g_start.append(t0[0])
+            g_dur.append(time.monotonic_ns() - t0[0])
+            g_gen.append(info["generation"])
+
+    gc.callbacks.append(on_gc)
+    if variant.endswith("gc.disable"):
+        gc.disable()
+    elif variant.endswith("gc.freeze"):
+        gc.collect()
+        gc.freeze()
+    n = int(seconds * 1000)
+    pacer = Pacer(cfg.run.dt_ns, time.monotonic_ns() + 20_000_000)
+    timing = TickTiming(pacer)
+    f_start, f_dur = array("q"), array("q")
+    clock, wall = time.monotonic_ns, time.time_ns
+    boot = time.time_ns()
+    for k in range(n):
+        begin = pacer.wait(k)
+        payload = core.outgoing(wall())
+        if pub is not None:
+            pub.put(payload)
+            while True:
+                try:
+                    data = inbox.get_nowait()
+                except queue.Empty:
+                    break
+                core.receive(data, wall(), None)
+        else:
+            # the peer's sample of this tick, as if it had just arrived
+            s = SlaveState(
+                k,
+                boot,
+                k * 1e-3,
+                wall(),
+                (0.3, 0.4),
+                (0.0, 0.0),
+                (0.3, 0.4),
+                (0.0, 0.0),
+                (2.0, 2.0),
+                (0.5, 1.0),
+                "RUN",
+                k - 1,
+            )
+            core.receive(encode(s), wall(), None)
+        core.step()
+        timing.record(begin, clock())
+        if trace is not None and (k + 1) % 1000 == 0:
+            f0 = clock()
+            trace.write(core.trace.take_new())
+            f_start.append(f0)
+            f_dur.append(clock() - f0)
+        if session is not None and (k + 1) % 100 == 0:
+            status_pub.put(b"\x80")
+    gc.callbacks.remove(on_gc)
+    summary = timing.summary()
+    a = timing.arrays()
+    tim = {k: np.asarray(v, dtype=np.int64) for k, v in a.items()}
+    runs = stall_runs(tim)
+    gs, gd, gg = (np.frombuffer(x, dtype=np.int64) for x in (g_start, g_dur, g_gen))
+    fs, fd = np.frombuffer(f_start, dtype=np.int64), np.frombuffer(f_dur, dtype=np.int64)
+    stalls = []
+    for s in runs:
+        lo, hi = s["window"]
+        gi, fi = overlaps(gs, gd, lo, hi), overlaps(fs, fd, lo, hi)
+        stalls.append(
+            {
+                "tick": s["tick"],
+                "late_ms": s["late_ms"],
+                "gc_ms": float(gd[gi].sum() / 1e6),
+                "flush_ms": float(fd[fi].sum() / 1e6),
+            }
+        )
+    result = {
+        "variant": variant,
+        "summary": {k: v for k, v in summary.items() if k != "stalls"},
+        "stalls": stalls,
+        "gc": {
+            str(int(g)): {
+                "count": int((gg == g).sum()),
+                "max_ms": float(gd[gg == g].max() / 1e6),
+                "total_ms": float(gd[gg == g].sum() / 1e6),
+            }
+            for g in np.unique(gg)
+        },
+        "flush_ms": [float(x / 1e6) for x in fd],
+        "received": core.inbox.arrived,
+    }
+    print("loop-result " + json.dumps(result), flush=True)
+    if session is not None:
+        token.undeclare()
+        watch.close()
+        session.close()
+    if trace is not None:
+        trace.finish()
+    shutil.rmtree(tmp, ignore_errors=True)
+    return 0
+
+
+def peer_worker(args: argparse.Namespace) -> int:
+    """The loop's peer: publishes slave_state at 1 kHz, subscribes to the loop's state."""
+    import zenoh
+
+    from common.clock import Pacer
+    from common.protocol import Keys, SlaveState, encode
+    from common.transport import PeerWatch, ZenohOptions, open_session, wait_matching
+
+    keys = Keys("loop")
+    received = [0]
+    with open_session(ZenohOptions(mode="peer", connect=(args.endpoint,))) as session:
+        pub = session.declare_publisher(
+            keys.s2m_tx, congestion_control=zenoh.CongestionControl.BLOCK
+        )
+
+        def on_sample(_s: zenoh.Sample) -> None:
+            received[0] += 1
+
+        session.declare_subscriber(keys.m2s_tx, on_sample)
+        watch = PeerWatch(session, keys.alive("*"))
+        token = session.liveliness().declare_token(keys.alive("slave"))
+        watch.wait([keys.alive("master")], 30.0, "peer")
+        wait_matching([pub], 30.0, "peer")
+        print(f"{BENCH_READY} role=peer", flush=True)
+        boot = time.time_ns()
+        pacer = Pacer(1_000_000, time.monotonic_ns())
+        k = 0
+        while watch.alive(keys.alive("master")):
+            pacer.wait(k)
+            s = SlaveState(
+                k,
+                boot,
+                k * 1e-3,
+                time.time_ns(),
+                (0.3, 0.4),
+                (0.0, 0.0),
+                (0.3, 0.4),
+                (0.0, 0.0),
+                (2.0, 2.0),
+                (0.5, 1.0),
+                "RUN",
+                k - 1,
+            )
+            pub.put(encode(s))
+            k += 1
+        token.undeclare()
+        watch.close()
+    return 0
+
+
+def part_loops(args: argparse.Namespace, out: dict[str, Any]) -> None:
+    variants = [v.strip() for v in args.loop_variants.split(",") if v.strip()]
+    print(f"== stand-alone 1 kHz loops of the master's realtime tick, {args.loop_seconds:g} s each")
+    print(
+        f"{'variant':<17}{'miss %':>7}{'jitter p99 µs':>14}{'late max ms':>12}"
+        f"{'work p50/p99 µs':>17}"
+        f"{'stalls':>7}  {'GC gen0/1/2: count, max ms':<34}{'flush first/median ms':>22}"
+        "  stalls (tick: late ms [gc ms, flush ms])"
+    )
+    res = {}
+    me = str(Path(__file__).resolve())
+    for v in variants:
+        base = [sys.executable, me, "--loop-worker", v, "--loop-seconds", str(args.loop_seconds)]
+        with Children() as children:
+            if "zenoh" in v or v.startswith("site"):
+                ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+                loop = children.start(v, [*base, "--endpoint", ep])
+                loop.wait_line(BENCH_READY, 30)
+                peer = children.start(
+                    f"{v}/peer", [sys.executable, me, "--peer-worker", "--endpoint", ep]
+                )
+                peer.wait_line(BENCH_READY, 30)
+            else:
+                loop = children.start(v, base)
+            line = loop.wait_line("loop-result ", args.loop_seconds * 3 + 60)
+        r = json.loads(line.split(" ", 1)[1])
+        res[v] = r
+        s = r["summary"]
+        gtxt = " ".join(
+            f"{r['gc'].get(g, {'count': 0})['count']},{r['gc'].get(g, {'max_ms': 0})['max_ms']:.1f}"
+            for g in ("0", "1", "2")
+        )
+        f = r["flush_ms"]
+        ftxt = f"{f[0]:.1f}/{np.median(f[1:] or f):.1f}" if f else "-"
+        st = " ".join(
+            f"{x['tick']}:{x['late_ms']:.1f}[{x['gc_ms']:.1f},{x['flush_ms']:.1f}]"
+            for x in r["stalls"][:6]
+        )
+        print(
+            f"{v:<17}{100 * s['deadline_miss_rate']:>7.3f}{s['period_jitter_us']['p99']:>14.0f}"
+            f"{s['wake_lateness_us']['max'] / 1e3:>12.1f}"
+            f"{s['work_us']['p50']:>9.0f}{s['work_us']['p99']:>8.0f}{s['stall_count']:>7}  "
+            f"{gtxt:<34}{ftxt:>22}  {st}"
+        )
+    out["loops"] = res
+
+
+# --------------------------------------------------------------------------- lockstep
+
+
+def part_lockstep(args: argparse.Namespace, work: Path, out: dict[str, Any]) -> None:
+    print(f"== lockstep: python -m common.cli run --clock lockstep --duration {args.duration:g}")
+    res: dict[str, Any] = {}
+    with CpuSampler() as cpu:
+        wall, _, _ = run_cli(work / "lockstep", "lockstep", args.duration, None, calls=False)
+    m = json.loads((work / "lockstep" / "metrics.json").read_text())["timing"]
+    site_wall = {r: m["sites"][r]["wall_s"] for r in ("master", "slave")}
+    print(
+        f"plain: command wall {wall:.2f} s, launcher wall {m['wall_s']:.2f} s, real-time factor "
+        f"{m['real_time_factor']:.2f}x (target >= {TARGET_RTF:g}x: "
+        f"{'met' if m['real_time_factor'] >= TARGET_RTF else 'NOT met'}); site wall (session "
+        f"open to end) master {site_wall['master']:.2f} s, slave {site_wall['slave']:.2f} s"
+    )
+    print(f"  {cpu.report()}")
+    res["plain"] = {
+        "command_wall_s": wall,
+        "launcher_wall_s": m["wall_s"],
+        "real_time_factor": m["real_time_factor"],
+        "site_wall_s": site_wall,
+        "cpu": cpu.report(),
+    }
+    instr = work / "lockstep-instr"
+    wall2, _, _ = run_cli(work / "lockstep2", "lockstep", args.duration, instr, calls=True)
+    m2 = json.loads((work / "lockstep2" / "metrics.json").read_text())["timing"]
+    inst = read_instrumentation(instr)
+    print(
+        f"instrumented: command wall {wall2:.2f} s, real-time factor {m2['real_time_factor']:.2f}x"
+    )
+    n_ticks = round(args.duration * 1000)
+    # the tick loop: from the relay's first to its last tick arrival
+    relay = inst.get("netem", {}).get("calls", {})
+    arr = relay.get("lockstep_arrival", {"start": [], "dur": []})
+    rs = np.asarray(arr["start"], dtype=np.int64)
+    loop_s = float((rs[-1] - rs[0]) / 1e9) if rs.size > 1 else float("nan")
+    per_tick_us = loop_s / n_ticks * 1e6
+    print(
+        f"  tick loop (relay's first to last arrival): {loop_s:.2f} s = {per_tick_us:.0f} µs "
+        f"per tick; the rest of the wall time is start-up, peer discovery and the merge"
+    )
+    breakdown: dict[str, Any] = {"loop_s": loop_s, "per_tick_us": per_tick_us}
+    print("  Python work per tick [µs] (sum of call durations / ticks; nested calls overlap):")
+    for role in ("master", "slave", "netem"):
+        calls = inst.get(role, {}).get("calls", {})
+        parts = {}
+        for name, c in calls.items():
+            d = np.asarray(c["dur"], dtype=np.int64)
+            if d.size:
+                parts[name] = {
+                    "per_tick_us": float(d.sum() / n_ticks / 1e3),
+                    "calls": int(d.size),
+                    "p50_us": float(np.median(d) / 1e3),
+                    "p99_us": float(np.percentile(d, 99) / 1e3),
+                }
+        g = inst.get(role, {}).get("gc", {})
+        gd = np.asarray(g.get("dur", []), dtype=np.int64)
+        parts["gc"] = {
+            "per_tick_us": float(gd.sum() / n_ticks / 1e3),
+            "calls": int(gd.size),
+            "p50_us": float(np.median(gd) / 1e3) if gd.size else 0.0,
+            "p99_us": float(np.percentile(gd, 99) / 1e3) if gd.size else 0.0,
+        }
+        breakdown[role] = parts
+        txt = ", ".join(
+            f"{k} {v['per_tick_us']:.1f} (p50 {v['p50_us']:.1f}, {v['calls']} calls)"
+            for k, v in parts.items()
+        )
+        print(f"    {role}: {txt}")
+    # critical path estimate: callbacks of a site are its Python work per tick
+    busy = {
+        r: sum(v["per_tick_us"] for k, v in breakdown[r].items() if k in ("on_data", "on_grant"))
+        for r in ("master", "slave")
+    }
+    busy["netem"] = breakdown["netem"].get("lockstep_arrival", {}).get("per_tick_us", 0.0)
+    print(
+        f"  per tick: master callbacks {busy['master']:.0f} µs, "
+        f"slave callbacks {busy['slave']:.0f} µs, "
+        f"relay {busy['netem']:.0f} µs of {per_tick_us:.0f} µs; the remainder "
+        f"({per_tick_us - max(busy['master'], busy['slave']) - busy['netem']:.0f} µs) is Zenoh "
+        "transport, wake-ups and waiting (two hops per tick: site → relay → site)"
+    )
+    res["instrumented"] = {
+        "command_wall_s": wall2,
+        "real_time_factor": m2["real_time_factor"],
+        "breakdown": breakdown,
+        "busy_us": busy,
+    }
+    out["lockstep"] = res
+
+
+# --------------------------------------------------------------------------- main
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.loop_worker:
+        return loop_worker(args)
+    if args.peer_worker:
+        return peer_worker(args)
+    parts = [p.strip() for p in args.parts.split(",") if p.strip()]
+    print(f"machine: {machine_note()}")
+    busy = other_processes_cpu(set(), 1.0)
+    print("other busy processes:", ", ".join(f"{n} {p:.0f}%" for n, p in busy) or "none")
+    work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="bench-timing-"))
+    work.mkdir(parents=True, exist_ok=True)
+    out: dict[str, Any] = {"machine": machine_note(), "args": vars(args)}
+    started = time.perf_counter()
+    try:
+        if "realtime" in parts:
+            part_realtime(args, work, out)
+            print()
+        if "loops" in parts:
+            part_loops(args, out)
+            print()
+        if "lockstep" in parts:
+            part_lockstep(args, work, out)
+    finally:
+        if not args.keep:
+            shutil.rmtree(work, ignore_errors=True)
+    print(f"wall {time.perf_counter() - started:.0f} s")
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=1, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

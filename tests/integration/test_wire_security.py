@@ -1,0 +1,199 @@
+"""Bad input and rogue publishers against a running slave process, over real Zenoh.
+
+A test process plays the master: it declares the master's liveliness token, announces the
+start, and publishes on the master's key (`--direct`, so nothing sits in between)."""
+
+from __future__ import annotations
+
+import json
+import signal
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+from hypothesis import HealthCheck, given, settings
+
+from common.auth import Signer, generate_key, write_key_file
+from common.protocol import Keys, MasterState, Start, encode
+from common.tracefile import read_trace
+from common.transport import ZenohOptions, open_session, wait_matching
+from tests.conftest import free_port
+from tests.integration.conftest import Process, Processes, common_args
+from tests.unit.test_protocol import payloads
+
+pytestmark = pytest.mark.integration
+
+
+class FakeMaster:
+    """A Zenoh session that looks like a master to the slave."""
+
+    def __init__(self, endpoint: str, session: str) -> None:
+        self.keys = Keys(session)
+        self.session = open_session(ZenohOptions(mode="client", connect=(endpoint,)))
+        self.pub = self.session.declare_publisher(
+            self.keys.m2s_tx, congestion_control=zenoh.CongestionControl.BLOCK
+        )
+        self.start_pub = self.session.declare_publisher(self.keys.start)
+        # the slave waits for someone to hear its state before it starts
+        self.feedback = self.session.declare_subscriber(self.keys.s2m_tx, lambda _s: None)
+        self.token = self.session.liveliness().declare_token(self.keys.alive("master"))
+        self.sent = 0
+
+    def start(self) -> None:
+        wait_matching([self.pub, self.start_pub], 20, "fake master")
+        self.start_pub.put(encode(Start(time.time_ns() + 100_000_000, 1_000_000, 60_000)))
+
+    def put(self, payload: bytes, attachment: bytes | None = None) -> None:
+        if attachment is None:
+            self.pub.put(payload)
+        else:
+            self.pub.put(payload, attachment=attachment)
+        self.sent += 1
+
+    def close(self) -> None:
+        self.session.close()
+
+
+def start_slave(procs: Processes, tmp: Path, session: str, endpoint: str, *extra: str) -> Process:
+    slave = procs.start("slave", "slave_site", "-l", endpoint, "--direct", "--duration", "60",
+                        *common_args(session, tmp, "slave", "realtime"), *extra)  # fmt: skip
+    slave.wait_ready()
+    return slave
+
+
+def stop_slave(slave: Process, tmp: Path) -> dict:
+    slave.signal(signal.SIGTERM)
+    assert slave.wait(30) == 0, slave.output
+    return json.loads((tmp / "slave" / "slave.json").read_text())
+
+
+def valid_payload(seq: int) -> bytes:
+    return encode(
+        MasterState(
+            seq,
+            1,
+            seq * 1e-3,
+            time.time_ns(),
+            (0.3, 0.3),
+            (0.0, 0.0),
+            (0.3, 0.3),
+            (1.2, 0.9),
+            (0.0, 0.0),
+            (0.0, 0.0),
+        )  # fmt: skip
+    )
+
+
+@pytest.fixture(scope="module")
+def fuzz_target(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple]:
+    tmp = tmp_path_factory.mktemp("fuzz")
+    procs = Processes()
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    fake = None
+    try:
+        slave = start_slave(procs, tmp, "fuzz", endpoint)
+        fake = FakeMaster(endpoint, "fuzz")
+        fake.start()
+        yield slave, fake, tmp
+    finally:
+        if fake is not None:
+            fake.close()
+        procs.close()
+
+
+@settings(max_examples=10_000, deadline=None, suppress_health_check=list(HealthCheck))
+@given(payloads)
+def test_fuzz_a_running_slave(fuzz_target: tuple, payload: bytes) -> None:
+    _, fake, _ = fuzz_target
+    fake.put(payload)
+
+
+def test_fuzzed_slave_survived_and_counted_every_payload(fuzz_target: tuple) -> None:
+    slave, fake, tmp = fuzz_target
+    assert fake.sent >= 10_000
+    time.sleep(0.5)  # let the last puts cross loopback before the stop (not a readiness wait)
+    site = stop_slave(slave, tmp)
+    inbox = site["inbox"]
+    assert inbox["arrived"] == fake.sent  # nothing lost, nothing invented
+    assert inbox["accepted"] + sum(inbox["rejected"].values()) == inbox["arrived"]
+    assert set(inbox["rejected"]) >= {"undecodable", "missing_field", "wrong_type"}
+    trace = read_trace(tmp / "slave" / "slave")
+    assert np.all(np.isfinite(trace.column("xs_x_m").to_numpy()))
+
+
+@pytest.mark.parametrize("rogue", ["no-key", "wrong-key"])
+def test_rogue_publisher_is_rejected_and_the_arm_does_not_move(
+    procs: Processes, tmp_path: Path, rogue: str
+) -> None:
+    key_file = str(tmp_path / "session.key")
+    write_key_file(key_file)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    slave = start_slave(procs, tmp_path, "auth", endpoint, "--key-file", key_file)
+    fake = FakeMaster(endpoint, "auth")
+    try:
+        fake.start()
+        signer = Signer(bytes.fromhex(generate_key()), "auth")  # not the session's key
+        for seq in range(2000):
+            payload = valid_payload(seq)
+            att = (
+                None if rogue == "no-key" else signer.attachment(fake.keys.m2s_tx, 1, seq, payload)
+            )
+            fake.put(payload, att)
+            time.sleep(0.0005)
+        time.sleep(0.3)
+        site = stop_slave(slave, tmp_path)
+    finally:
+        fake.close()
+    inbox = site["inbox"]
+    reason = "auth_missing" if rogue == "no-key" else "auth_bad_mac"
+    assert inbox["accepted"] == 0
+    assert inbox["rejected"] == {reason: 2000} and inbox["arrived"] == 2000
+    trace = read_trace(tmp_path / "slave" / "slave")
+    for axis in ("xs_x_m", "xs_y_m"):
+        x = trace.column(axis).to_numpy()
+        assert np.all(x == x[0])  # the arm never moved from its start pose
+
+
+def test_replayed_messages_are_rejected_during_a_live_run(procs: Processes, tmp_path: Path) -> None:
+    """Capture the master's signed samples, replay them while it runs: all rejected."""
+    key_file = str(tmp_path / "session.key")
+    write_key_file(key_file)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    slave = procs.start("slave", "slave_site", "-l", endpoint, "--direct", "--duration", "4",
+                        "--key-file", key_file,
+                        *common_args("replay", tmp_path, "slave", "realtime"))  # fmt: skip
+    slave.wait_ready()
+    master = procs.start("master", "master_site", "-e", endpoint, "--direct", "--duration", "4",
+                         "--key-file", key_file,
+                         *common_args("replay", tmp_path, "master", "realtime"))  # fmt: skip
+    master.wait_ready()
+    keys = Keys("replay")
+    captured: list[tuple[bytes, bytes]] = []
+    spy = open_session(ZenohOptions(mode="client", connect=(endpoint,)))
+    try:
+        spy.declare_subscriber(
+            keys.m2s_tx,
+            lambda s: (
+                captured.append((s.payload.to_bytes(), s.attachment.to_bytes()))
+                if len(captured) < 500
+                else None
+            ),
+        )
+        deadline = time.monotonic() + 20
+        while len(captured) < 500 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert len(captured) == 500
+        pub = spy.declare_publisher(keys.m2s_tx, congestion_control=zenoh.CongestionControl.BLOCK)
+        for payload, att in captured:
+            pub.put(payload, attachment=att)
+        assert master.wait(60) == 0, master.output
+        assert slave.wait(60) == 0, slave.output
+    finally:
+        spy.close()
+    site = json.loads((tmp_path / "slave" / "slave.json").read_text())
+    inbox = site["inbox"]
+    assert inbox["rejected"].get("auth_replay", 0) == 500
+    assert inbox["accepted"] > 3000  # the real master got through all along

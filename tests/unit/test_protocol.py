@@ -1,0 +1,186 @@
+"""The wire protocol: round trips, every validation reason, and a hypothesis fuzz of the
+decoder and the inbox (10,000 random and mutated payloads, each accounted for)."""
+
+from __future__ import annotations
+
+import math
+
+import msgpack
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from common.errors import ProtocolError
+from common.protocol import (
+    MAX_PAYLOAD_BYTES,
+    Grant,
+    Inbox,
+    Keys,
+    MasterState,
+    SlaveState,
+    Start,
+    decode,
+    encode,
+)
+
+MASTER = MasterState(
+    7,
+    123,
+    0.007,
+    7_000_000,
+    (0.1, -0.2),
+    (1.0, 0.5),
+    (0.1, -0.2),
+    (1.7, 0.3),
+    (0.1, 0.2),
+    (3.0, -1.0),
+)
+SLAVE = SlaveState(
+    7, 5, 0.007, 7_000_000, (1.7, 0.3), (0.0, 0.1), (1.7, 0.3), (2.0, -3.0), (2.0, 1.9),
+    (0.1, -0.2), "RUN", 6,
+)  # fmt: skip
+
+
+@pytest.mark.parametrize("msg", [MASTER, SLAVE, Grant(3, 9), Start(10**18, 1_000_000, 20_000)])
+def test_round_trip_is_exact(msg: object) -> None:
+    assert decode(encode(msg), type(msg)) == msg
+
+
+def test_keys_live_under_the_session() -> None:
+    k = Keys("clinic-1")
+    assert k.m2s_tx == "telerehab/clinic-1/m2s/tx" and k.s2m_rx == "telerehab/clinic-1/s2m/rx"
+    assert k.inbound("slave", direct=False) == k.m2s_rx
+    assert k.inbound("slave", direct=True) == k.m2s_tx
+    assert k.inbound("master", direct=False) == k.s2m_rx
+
+
+def body(**changes: object) -> bytes:
+    d = {"v": 1, "kind": "master_state", **dict(zip(MASTER._fields, MASTER, strict=True))}
+    for key, value in changes.items():
+        if value is ...:
+            del d[key]
+        else:
+            d[key] = value
+    return msgpack.packb(d)
+
+
+@pytest.mark.parametrize(
+    ("payload", "reason"),
+    [
+        (b"\x00" * (MAX_PAYLOAD_BYTES + 1), "oversized"),
+        (b"\xc1", "undecodable"),
+        (msgpack.packb([1, 2, 3]), "not_a_map"),
+        (body(v=2), "bad_version"),
+        (body(v="1"), "bad_version"),
+        (body(kind="slave_state"), "wrong_kind"),
+        (body(q_rad=...), "missing_field"),
+        (body(q_rad="up"), "wrong_type"),
+        (body(q_rad=[1.0]), "wrong_type"),
+        (body(seq=1.5), "wrong_type"),
+        (body(x_m=[math.nan, 0.0]), "not_finite"),
+        (body(dx_mps=[math.inf, 0.0]), "not_finite"),
+        (body(x_m=[1e9, 0.0]), "out_of_range"),
+        (body(seq=-1), "out_of_range"),
+        (body(t_sim_s=-0.5), "out_of_range"),
+    ],
+    ids=[
+        "oversized", "undecodable", "not-a-map", "version", "version-type", "kind", "missing",
+        "type", "pair-length", "int-type", "nan", "inf", "range", "negative-seq", "negative-time",
+    ],
+)  # fmt: skip
+def test_each_validation_reason(payload: bytes, reason: str) -> None:
+    with pytest.raises(ProtocolError) as info:
+        decode(payload, MasterState)
+    assert info.value.reason == reason
+
+
+def test_integers_are_accepted_for_floats_and_extra_fields_ignored() -> None:
+    msg = decode(body(x_m=[1, 0], extra="ignored"), MasterState)
+    assert msg.x_m == (1.0, 0.0) and isinstance(msg.x_m[0], float)
+
+
+def test_inbox_newest_wins_and_counts_duplicates_and_stale() -> None:
+    inbox = Inbox(MasterState)
+    assert inbox.offer(encode(MASTER._replace(seq=5)), 10**7)
+    assert not inbox.offer(encode(MASTER._replace(seq=5)), 10**7)  # duplicate
+    assert not inbox.offer(encode(MASTER._replace(seq=4)), 10**7)  # stale (reordered)
+    assert inbox.offer(encode(MASTER._replace(seq=6)), 10**7)
+    assert inbox.offer(encode(MASTER._replace(seq=0, boot=999)), 10**7)  # restarted sender
+    assert not inbox.offer(b"junk", 0)
+    assert inbox.latest.boot == 999
+    assert inbox.counters() == {
+        "arrived": 6, "accepted": 3, "rejected": {"duplicate": 1, "stale": 1, "undecodable": 1},
+    }  # fmt: skip
+
+
+def test_inbox_drops_samples_older_than_its_limit() -> None:
+    inbox = Inbox(MasterState, max_age_ns=50_000_000)
+    assert not inbox.offer(encode(MASTER), MASTER.t_send_ns + 60_000_000)
+    assert inbox.drops["too_old"] == 1
+
+
+# -- fuzz ---------------------------------------------------------------------------------
+
+valid = st.builds(
+    lambda seq, x: encode(MASTER._replace(seq=seq, x_m=(x, 0.5))),
+    st.integers(0, 2**40),
+    st.floats(-10, 10),
+)
+anything = st.recursive(
+    st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1) | st.floats() | st.text()
+    | st.binary(),
+    lambda children: st.lists(children, max_size=6) | st.dictionaries(st.text(), children, max_size=6),
+    max_leaves=20,
+)  # fmt: skip
+FIELDS = [*MASTER._fields, "v", "kind"]
+
+
+@st.composite
+def mutated(draw: st.DrawFn) -> bytes:
+    """A valid master_state with one field removed, replaced or made nasty, or its bytes
+    flipped or cut."""
+    how = draw(st.sampled_from(["drop", "replace", "nasty", "flip", "cut"]))
+    if how == "drop":
+        return body(**{draw(st.sampled_from(FIELDS)): ...})
+    if how == "replace":
+        return body(**{draw(st.sampled_from(FIELDS)): draw(anything)})
+    if how == "nasty":
+        value = draw(st.sampled_from([math.nan, -math.inf, 1e300, -(2**63), 2**64 - 1]))
+        field = draw(st.sampled_from(["x_m", "dq_radps", "t_sim_s", "seq", "ddx_mps2"]))
+        return body(**{field: [value, 0.0] if field.endswith(("_m", "ps", "ps2")) else value})
+    raw = bytearray(encode(MASTER))
+    if how == "flip":
+        i = draw(st.integers(0, len(raw) * 8 - 1))
+        raw[i // 8] ^= 1 << (i % 8)
+        return bytes(raw)
+    return bytes(raw[: draw(st.integers(0, len(raw) - 1))])
+
+
+payloads = (
+    st.binary(max_size=MAX_PAYLOAD_BYTES + 64)
+    | anything.map(lambda o: msgpack.packb(o, use_bin_type=True))
+    | mutated()
+    | valid
+)
+
+FUZZ_INBOX = Inbox(MasterState)
+FUZZ_SENT = [0]
+
+
+@settings(max_examples=10_000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(payloads)
+def test_fuzz_decoder_and_inbox(payload: bytes) -> None:
+    """Any payload: the decoder returns a valid record or raises ProtocolError (never
+    anything else), and the inbox counts it exactly once."""
+    try:
+        msg = decode(payload, MasterState)
+    except ProtocolError as exc:
+        assert exc.reason
+    else:
+        assert all(math.isfinite(v) for pair in msg[4:] for v in pair)
+    before = FUZZ_INBOX.arrived
+    FUZZ_INBOX.offer(payload, 10**18)
+    FUZZ_SENT[0] += 1
+    c = FUZZ_INBOX.counters()
+    assert c["arrived"] == before + 1
+    assert c["accepted"] + sum(c["rejected"].values()) == c["arrived"] == FUZZ_SENT[0]
