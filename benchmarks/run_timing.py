@@ -40,6 +40,7 @@ import tempfile
 import threading
 import time
 from array import array
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -61,6 +62,8 @@ STALL_MS = 5.0
 TARGET_MISS_RATE = 0.001
 TARGET_JITTER_P99_US = 500.0
 TARGET_RTF = 2.0
+# core: the master's tick (Pacer, outgoing, receive, step) with a synthetic peer sample;
+# site = core+zenoh+flush, the realtime site's loop; a +modifier adds one thing
 LOOP_VARIANTS = (
     "core",
     "core+flush",
@@ -68,7 +71,25 @@ LOOP_VARIANTS = (
     "site",
     "site+gc.disable",
     "site+gc.freeze",
+    "site+numpy.ma",
+    "site+numpy.ma+flush100",
 )
+LOOP_MODIFIERS = ("zenoh", "flush", "flush100", "gc.disable", "gc.freeze", "numpy.ma")
+
+
+def loop_modifiers(variant: str) -> set[str]:
+    """The modifiers of a loop variant name ("site" stands for zenoh + flush)."""
+    base, *mods = variant.split("+")
+    if base not in ("core", "site"):
+        raise SystemExit(f"loop variant {variant!r} must start with core or site")
+    bad = set(mods) - set(LOOP_MODIFIERS)
+    if bad:
+        raise SystemExit(f"loop variant {variant!r}: unknown {sorted(bad)}; use {LOOP_MODIFIERS}")
+    out = set(mods) | ({"zenoh", "flush"} if base == "site" else set())
+    if "flush100" in out:
+        out.add("flush")
+    return out
+
 
 # Installed as sitecustomize.py (PYTHONPATH) for the runs: records GC passes and selected
 # calls in arrays (no Python objects per event, so it does not feed the GC it watches) and
@@ -77,6 +98,7 @@ INSTRUMENT = r'''
 """benchmarks/run_timing.py instrumentation: GC passes and timed calls, dumped at exit."""
 import atexit, gc, json, os, sys, time
 from array import array
+from dataclasses import dataclass
 
 _dir = os.environ.get("BENCH_INSTRUMENT_DIR")
 _argv = list(getattr(sys, "orig_argv", []))
@@ -322,10 +344,22 @@ def read_instrumentation(folder: Path) -> dict[str, dict[str, Any]]:
     return out
 
 
-def run_cli(
-    out: Path, clock: str, duration: float, instrument: Path | None, calls: bool
-) -> tuple[float, SchedSampler | None, str]:
-    """One `python -m common.cli run`; its wall time [s] (command start to exit)."""
+@dataclass
+class CliRun:
+    """One finished `python -m common.cli run`."""
+
+    # command start to exit [s]
+    wall_s: float
+    # command start and exit [ns, monotonic]
+    t0_ns: int
+    t1_ns: int
+    sched: SchedSampler | None
+    output: str
+
+
+def run_cli(out: Path, clock: str, duration: float, instrument: Path | None, calls: bool) -> CliRun:
+    """One `python -m common.cli run` (its own session, ended in `finally`), optionally with
+    the instrumentation on its PYTHONPATH; realtime runs are sampled with SchedSampler."""
     env = {}
     if instrument is not None:
         instrument.mkdir(parents=True, exist_ok=True)
@@ -342,16 +376,16 @@ def run_cli(
     cmd += ["--duration", str(duration), "--quiet", "--no-figures", "--out", str(out)]
     cmd += ["--session", f"timing{os.getpid()}"]
     with Children() as children:
-        t0 = time.perf_counter()
+        t0 = time.monotonic_ns()
         child = children.start(f"run {clock}", cmd, env=env)
         sampler = SchedSampler(child.popen.pid) if clock == "realtime" else None
         with sampler if sampler is not None else contextlib.nullcontext():
             code = child.popen.wait(duration * 5 + 120)
-        wall = time.perf_counter() - t0
+        t1 = time.monotonic_ns()
         child._reader.join(5)
         if code != 0:
             raise RuntimeError(f"telerehab run ({clock}) exited {code}:\n{child.tail(30)}")
-        return wall, sampler, "\n".join(child.lines)
+        return CliRun((t1 - t0) / 1e9, t0, t1, sampler, "\n".join(child.lines))
 
 
 # --------------------------------------------------------------------------- realtime
@@ -364,8 +398,10 @@ def part_realtime(args: argparse.Namespace, work: Path, out: dict[str, Any]) -> 
     )
     run_dir, instr = work / "realtime", work / "realtime-instr"
     with CpuSampler() as cpu:
-        wall, sched, _ = run_cli(run_dir, "realtime", args.duration, instr, calls=False)
-    assert sched is not None
+        run = run_cli(run_dir, "realtime", args.duration, instr, calls=False)
+    wall, sched = run.wall_s, run.sched
+    if sched is None:
+        raise RuntimeError("no schedstat samples")
     metrics = json.loads((run_dir / "metrics.json").read_text())
     inst = read_instrumentation(instr)
     cpu_series = cpu.series()
@@ -532,8 +568,12 @@ def loop_worker(args: argparse.Namespace) -> int:
     from common.tracefile import TraceFile
 
     variant = args.loop_worker
-    zenoh_on = "zenoh" in variant or variant.startswith("site")
-    flush_on = "flush" in variant or variant.startswith("site")
+    mods = loop_modifiers(variant)
+    zenoh_on, flush_on = "zenoh" in mods, "flush" in mods
+    flush_every = 100 if "flush100" in mods else 1000
+    if "numpy.ma" in mods:
+        # what pyarrow's first pa.table() from numpy arrays imports lazily (the first flush)
+        import numpy.ma  # noqa: F401
     seconds = args.loop_seconds
     cfg = load_config(None, [f"run.duration_s={seconds + 1.0}"])
     core = make_core(cfg, "master", time.time_ns())
@@ -571,12 +611,12 @@ def loop_worker(args: argparse.Namespace) -> int:
             g_dur.append(time.monotonic_ns() - t0[0])
             g_gen.append(info["generation"])
 
-    gc.callbacks.append(on_gc)
-    if variant.endswith("gc.disable"):
+    if "gc.disable" in mods:
         gc.disable()
-    elif variant.endswith("gc.freeze"):
+    elif "gc.freeze" in mods:
         gc.collect()
         gc.freeze()
+    gc.callbacks.append(on_gc)
     n = int(seconds * 1000)
     pacer = Pacer(cfg.run.dt_ns, time.monotonic_ns() + 20_000_000)
     timing = TickTiming(pacer)
@@ -613,7 +653,7 @@ def loop_worker(args: argparse.Namespace) -> int:
             core.receive(encode(s), wall(), None)
         core.step()
         timing.record(begin, clock())
-        if trace is not None and (k + 1) % 1000 == 0:
+        if trace is not None and (k + 1) % flush_every == 0:
             f0 = clock()
             trace.write(core.trace.take_new())
             f_start.append(f0)
@@ -729,7 +769,7 @@ def part_loops(args: argparse.Namespace, out: dict[str, Any]) -> None:
     for v in variants:
         base = [sys.executable, me, "--loop-worker", v, "--loop-seconds", str(args.loop_seconds)]
         with Children() as children:
-            if "zenoh" in v or v.startswith("site"):
+            if "zenoh" in loop_modifiers(v):
                 ep = f"tcp/127.0.0.1:{free_tcp_port()}"
                 loop = children.start(v, [*base, "--endpoint", ep])
                 loop.wait_line(BENCH_READY, 30)
@@ -765,11 +805,51 @@ def part_loops(args: argparse.Namespace, out: dict[str, Any]) -> None:
 # --------------------------------------------------------------------------- lockstep
 
 
+def critical_path(inst: dict[str, dict[str, Any]], n_ticks: int) -> dict[str, dict[str, float]]:
+    """Split each lockstep tick period along its critical path, from the instrumented calls.
+
+    Tick k's two state arrivals at the relay are its `_lockstep_arrival` calls 2k and 2k+1
+    (they run one at a time, under its lock); the second one forwards and grants. Site S's
+    `on_grant` call k starts when grant k arrives and ends after S stepped and published
+    tick k+1. The site that finished later is on the path, so
+    period = down + site + up + relay, exactly, per tick."""
+    try:
+        arr = inst["netem"]["calls"]["lockstep_arrival"]
+        grants = {r: inst[r]["calls"]["on_grant"] for r in ("master", "slave")}
+    except KeyError:
+        return {}
+    a_s = np.asarray(arr["start"], dtype=np.int64)
+    a_e = a_s + np.asarray(arr["dur"], dtype=np.int64)
+    if a_s.size < 2 * n_ticks:
+        return {}
+    second_start = a_s[1 : 2 * n_ticks : 2]
+    relay_end = a_e[1 : 2 * n_ticks : 2]
+    g = {}
+    for r, c in grants.items():
+        gs = np.asarray(c["start"], dtype=np.int64)[:n_ticks]
+        g[r] = (gs, gs + np.asarray(c["dur"], dtype=np.int64)[:n_ticks])
+    n = min(n_ticks - 1, *(len(v[0]) for v in g.values()))
+    later = g["master"][1][:n] >= g["slave"][1][:n]
+    g_start = np.where(later, g["master"][0][:n], g["slave"][0][:n])
+    g_end = np.where(later, g["master"][1][:n], g["slave"][1][:n])
+    comp = {
+        "period": (relay_end[1 : n + 1] - relay_end[:n]) / 1e3,
+        "down": (g_start - relay_end[:n]) / 1e3,
+        "site": (g_end - g_start) / 1e3,
+        "up": (second_start[1 : n + 1] - g_end) / 1e3,
+        "relay": (relay_end[1 : n + 1] - second_start[1 : n + 1]) / 1e3,
+    }
+    return {
+        k: {"p50": float(np.median(v)), "p90": float(np.percentile(v, 90)), "mean": float(v.mean())}
+        for k, v in comp.items()
+    }
+
+
 def part_lockstep(args: argparse.Namespace, work: Path, out: dict[str, Any]) -> None:
     print(f"== lockstep: python -m common.cli run --clock lockstep --duration {args.duration:g}")
     res: dict[str, Any] = {}
     with CpuSampler() as cpu:
-        wall, _, _ = run_cli(work / "lockstep", "lockstep", args.duration, None, calls=False)
+        wall = run_cli(work / "lockstep", "lockstep", args.duration, None, calls=False).wall_s
     m = json.loads((work / "lockstep" / "metrics.json").read_text())["timing"]
     site_wall = {r: m["sites"][r]["wall_s"] for r in ("master", "slave")}
     print(
@@ -787,7 +867,8 @@ def part_lockstep(args: argparse.Namespace, work: Path, out: dict[str, Any]) -> 
         "cpu": cpu.report(),
     }
     instr = work / "lockstep-instr"
-    wall2, _, _ = run_cli(work / "lockstep2", "lockstep", args.duration, instr, calls=True)
+    run2 = run_cli(work / "lockstep2", "lockstep", args.duration, instr, calls=True)
+    wall2 = run2.wall_s
     m2 = json.loads((work / "lockstep2" / "metrics.json").read_text())["timing"]
     inst = read_instrumentation(instr)
     print(
@@ -800,11 +881,20 @@ def part_lockstep(args: argparse.Namespace, work: Path, out: dict[str, Any]) -> 
     rs = np.asarray(arr["start"], dtype=np.int64)
     loop_s = float((rs[-1] - rs[0]) / 1e9) if rs.size > 1 else float("nan")
     per_tick_us = loop_s / n_ticks * 1e6
+    startup_s = (int(rs[0]) - run2.t0_ns) / 1e9 if rs.size else float("nan")
+    ending_s = (run2.t1_ns - int(rs[-1])) / 1e9 if rs.size else float("nan")
     print(
-        f"  tick loop (relay's first to last arrival): {loop_s:.2f} s = {per_tick_us:.0f} µs "
-        f"per tick; the rest of the wall time is start-up, peer discovery and the merge"
+        f"  of the command's {wall2:.2f} s: start-up to the first tick {startup_s:.2f} s "
+        f"(processes, imports, Zenoh sessions, discovery), tick loop (relay's first to last "
+        f"arrival) {loop_s:.2f} s = {per_tick_us:.0f} µs per tick, outputs + merge + exit "
+        f"{ending_s:.2f} s"
     )
-    breakdown: dict[str, Any] = {"loop_s": loop_s, "per_tick_us": per_tick_us}
+    breakdown: dict[str, Any] = {
+        "loop_s": loop_s,
+        "per_tick_us": per_tick_us,
+        "startup_s": startup_s,
+        "ending_s": ending_s,
+    }
     print("  Python work per tick [µs] (sum of call durations / ticks; nested calls overlap):")
     for role in ("master", "slave", "netem"):
         calls = inst.get(role, {}).get("calls", {})
@@ -832,24 +922,20 @@ def part_lockstep(args: argparse.Namespace, work: Path, out: dict[str, Any]) -> 
             for k, v in parts.items()
         )
         print(f"    {role}: {txt}")
-    # critical path estimate: callbacks of a site are its Python work per tick
-    busy = {
-        r: sum(v["per_tick_us"] for k, v in breakdown[r].items() if k in ("on_data", "on_grant"))
-        for r in ("master", "slave")
-    }
-    busy["netem"] = breakdown["netem"].get("lockstep_arrival", {}).get("per_tick_us", 0.0)
-    print(
-        f"  per tick: master callbacks {busy['master']:.0f} µs, "
-        f"slave callbacks {busy['slave']:.0f} µs, "
-        f"relay {busy['netem']:.0f} µs of {per_tick_us:.0f} µs; the remainder "
-        f"({per_tick_us - max(busy['master'], busy['slave']) - busy['netem']:.0f} µs) is Zenoh "
-        "transport, wake-ups and waiting (two hops per tick: site → relay → site)"
-    )
+    path = critical_path(inst, n_ticks)
+    if path:
+        print(
+            "  critical path per tick (median [p90] µs; one clock for all processes): the relay "
+            "sends the grants of tick k → the later site's grant callback starts (down: hop + "
+            "its on_data) → it steps and publishes tick k+1 (site) → the relay's callback for "
+            "that state starts (up: hop) → the relay forwards and grants (relay):"
+        )
+        print("    " + ", ".join(f"{k} {v['p50']:.0f} [{v['p90']:.0f}]" for k, v in path.items()))
     res["instrumented"] = {
         "command_wall_s": wall2,
         "real_time_factor": m2["real_time_factor"],
         "breakdown": breakdown,
-        "busy_us": busy,
+        "critical_path_us": path,
     }
     out["lockstep"] = res
 
@@ -871,6 +957,7 @@ def main(argv: list[str] | None = None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     out: dict[str, Any] = {"machine": machine_note(), "args": vars(args)}
     started = time.perf_counter()
+    failed = True
     try:
         if "realtime" in parts:
             part_realtime(args, work, out)
@@ -880,8 +967,11 @@ def main(argv: list[str] | None = None) -> int:
             print()
         if "lockstep" in parts:
             part_lockstep(args, work, out)
+        failed = False
     finally:
-        if not args.keep:
+        if failed:
+            print(f"failed: the runs' outputs and logs are kept in {work}", file=sys.stderr)
+        elif not args.keep:
             shutil.rmtree(work, ignore_errors=True)
     print(f"wall {time.perf_counter() - started:.0f} s")
     if args.json:

@@ -20,6 +20,8 @@ The machine is shared: compare best-of-N figures, and look at the spread.
 from __future__ import annotations
 
 import argparse
+import os
+import platform
 import statistics
 import time
 
@@ -134,7 +136,11 @@ def main(argv: list[str] | None = None) -> int:
     run_inproc(cfg)  # warm-up: imports, tables, allocator
     walls, last = time_runs(cfg, args.runs)
     best, median = min(walls), statistics.median(walls)
-    print(f"in-process run: {sim_s:g} s simulated, {n} ticks of {cfg.run.dt_s * 1e3:g} ms")
+    print(
+        f"{platform.python_implementation()} {platform.python_version()}, "
+        f"{os.cpu_count()} CPUs; in-process run: {sim_s:g} s simulated, "
+        f"{n} ticks of {cfg.run.dt_s * 1e3:g} ms"
+    )
     print(f"  wall [s] over {args.runs} runs: {spread(walls)}")
     print(f"  RTF: best {sim_s / best:.1f}x  median {sim_s / median:.1f}x")
     print(f"  per tick: best {best / n * 1e6:.1f} µs  median {median / n * 1e6:.1f} µs")

@@ -258,6 +258,42 @@ class PatientConfig:
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
+class BilateralConfig:
+    """Force reflection to the therapist, and how it crosses the network (SPEC §6)."""
+
+    # "off": the paper's one-way scheme; "direct": the contact force is sent back and
+    # applied to the therapist as is; "wave": wave-variable coupling (Niemeyer & Slotine)
+    mode: Literal["off", "direct", "wave"] = "off"
+    # therapist admittance per joint, M q̈_a + B q̇_a + K q_a = Jᵀ f_r, added to q_d
+    # stiffness [N·m/rad]
+    therapist_K_Nm_per_rad: float = 40.0
+    # damping [N·m·s/rad]
+    therapist_B_Nms_per_rad: float = 4.0
+    # inertia [kg·m²]
+    therapist_M_kgm2: float = 0.5
+    # scale of the force reflected to the therapist
+    reflect_gain: float = 1.0
+    # wave impedance b [N·s/m]
+    wave_impedance_Ns_per_m: float = 20.0
+    # cut-off of the low-pass each side applies to the waves it receives [Hz]
+    wave_filter_hz: float = 10.0
+    # wave mode: slow correction of the slave's integrated position towards the master's
+    # (the position drift of pure velocity waves) [1/s]; 0 switches it off
+    drift_gain_per_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in (
+            "therapist_K_Nm_per_rad",
+            "therapist_M_kgm2",
+            "wave_impedance_Ns_per_m",
+            "wave_filter_hz",
+        ):
+            _positive("bilateral", name, getattr(self, name))
+        for name in ("therapist_B_Nms_per_rad", "reflect_gain", "drift_gain_per_s"):
+            _non_negative("bilateral", name, getattr(self, name))
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
 class SafetyConfig:
     """The slave's safety supervisor: force, speed and workspace limits, link watchdog."""
 
@@ -355,6 +391,7 @@ class Config:
     slave: SlaveConfig = field(default_factory=SlaveConfig)
     patient: PatientConfig = field(default_factory=PatientConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
+    bilateral: BilateralConfig = field(default_factory=BilateralConfig)
     network: NetworkConfig = field(default_factory=NetworkConfig)
 
 

@@ -97,6 +97,47 @@ def slave_metrics(s: Columns, m: Columns, H_true: tuple[float, float]) -> dict[s
     }
 
 
+# a run counts as unstable from the first tick where the contact force passes this, a state
+# goes non-finite, or the slave leaves any place an arm of this size can reach
+UNSTABLE_FORCE_N = 100.0
+UNSTABLE_REACH_M = 3.0
+
+
+def coupling_metrics(m: Columns, s: Columns, dt: float, mode: str) -> dict[str, Any]:
+    """Energy the network link creates, force-reflection error, and stability.
+
+    The channel is everything between the master port (velocity ẋ_M in, reflected force f_r
+    out) and the slave port (commanded velocity ẋ_cmd out, contact force f_e in). The energy
+    it holds is E(t) = ∫ (-f_r·ẋ_M + f_e·ẋ_cmd) dt: a passive channel keeps E(t) >= 0, and
+    -min E(t) is the energy it injected.
+    """
+    n = min(len(m["t_s"]), len(s["t_s"]))
+    fr_x, fr_y = m["fr_x_N"][:n], m["fr_y_N"][:n]
+    fe_x, fe_y = s["fe_x_N"][:n], s["fe_y_N"][:n]
+    power = (
+        -(fr_x * m["dx_mps"][:n] + fr_y * m["dy_mps"][:n])
+        + fe_x * s["dxcmd_x_mps"][:n]
+        + fe_y * s["dxcmd_y_mps"][:n]
+    )
+    with np.errstate(all="ignore"):
+        energy = np.cumsum(power) * dt
+        force = np.hypot(s["fe_x_N"], s["fe_y_N"])
+        reach = np.hypot(s["xs_x_m"], s["xs_y_m"])
+        bad = ~np.isfinite(force) | ~np.isfinite(reach) | (force > UNSTABLE_FORCE_N)
+        bad |= reach > UNSTABLE_REACH_M
+    first_bad = np.flatnonzero(bad)
+    finite_energy = energy[np.isfinite(energy)]
+    injected = float(max(0.0, -finite_energy.min())) if finite_energy.size else None
+    return {
+        "mode": mode,
+        "channel_energy_final_J": float(energy[-1]) if n and np.isfinite(energy[-1]) else None,
+        "channel_energy_injected_J": injected,
+        "force_tracking_rms_N": ([_rms(fr_x - fe_x), _rms(fr_y - fe_y)] if mode != "off" else None),
+        "stable": not bool(first_bad.size),
+        "unstable_from_s": float(s["t_s"][first_bad[0]]) if first_bad.size else None,
+    }
+
+
 def safety_metrics(s: Columns) -> dict[str, Any]:
     """Ticks spent in each safety state and the number of state changes (from the trace)."""
     from common.protocol import SAFETY_STATES
@@ -160,6 +201,7 @@ def compute_metrics(
         "run": run_info or {},
         "master": {**master_metrics(master, cfg.run.duration_s), "feedback": feedback},
         "slave": slave_part,
+        "coupling": coupling_metrics(master, slave, cfg.run.dt_s, cfg.bilateral.mode),
         "network": network,
         "timing": timing,
         "config": config_to_dict(cfg),

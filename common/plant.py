@@ -127,7 +127,7 @@ class Arm:
         """q̈ from M q̈ + C q̇ + G + Δ + d = τ, solving the 2x2 system in closed form.
 
         M, C and G are written out here rather than taken from `dynamics`: this runs four
-        times per RK4 step, and the call and the tuple would cost a third of its time.
+        times per RK4 step, and the extra call and 9-tuple would add about 15 % to it.
         """
         b = self._b
         bc = b * math.cos(q2)

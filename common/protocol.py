@@ -127,6 +127,10 @@ class MasterState(NamedTuple):
     x_m: Pair  # end-effector position x_M
     dx_mps: Pair  # end-effector velocity ẋ_M
     ddx_mps2: Pair  # end-effector acceleration ẍ_M
+    # bilateral wave coupling only (absent otherwise): the forward wave u [√(N·W)... see docs]
+    wave: Pair | None = None
+    # cumulative wave energy sent so far [J]
+    wave_energy_J: float | None = None
 
 
 class SlaveState(NamedTuple):
@@ -144,6 +148,10 @@ class SlaveState(NamedTuple):
     q_rad: Pair  # joint angles of the slave arm (closed-form IK)
     safety: str  # one of SAFETY_STATES
     master_seq: int  # seq of the master sample last applied, -1 before the first
+    # bilateral wave coupling only (absent otherwise): the backward wave v
+    wave: Pair | None = None
+    # cumulative wave energy sent so far [J]
+    wave_energy_J: float | None = None
 
 
 class Start(NamedTuple):
@@ -223,9 +231,7 @@ def _integer(name: str, low: int) -> Callable[[Any], int]:
         if type(value) is int and low <= value <= _INT_MAX:
             return value
         if type(value) is not int:
-            raise ProtocolError(
-                "wrong_type", f"{name} must be an integer, got {_type_name(value)}"
-            )
+            raise ProtocolError("wrong_type", f"{name} must be an integer, got {_type_name(value)}")
         raise ProtocolError("out_of_range", f"{name} = {value!r}")
 
     return check
@@ -262,7 +268,11 @@ _VALIDATORS: dict[str, Callable[[Any], Any]] = {
     "f_e_N": _pair("f_e_N", 1e5),
     "H_hat_kg": _pair("H_hat_kg", 1e6),
     "safety": _choice("safety", SAFETY_STATES),
+    "wave": _pair("wave", 1e6),
+    "wave_energy_J": _number("wave_energy_J", 0.0, 1e15),
 }
+# fields a record may leave out (None when absent; encode omits them when None)
+_OPTIONAL = frozenset({"wave", "wave_energy_J"})
 
 _RECORDS: dict[str, type] = {
     "master_state": MasterState,
@@ -272,7 +282,15 @@ _RECORDS: dict[str, type] = {
 }
 _KIND_OF: dict[type, str] = {v: k for k, v in _RECORDS.items()}
 _SCHEMAS = {
-    kind: tuple((name, _VALIDATORS[name]) for name in rec._fields) for kind, rec in _RECORDS.items()
+    kind: tuple((name, _VALIDATORS[name]) for name in rec._fields if name not in _OPTIONAL)
+    for kind, rec in _RECORDS.items()
+}
+_OPTIONAL_OF = {
+    kind: tuple((name, _VALIDATORS[name]) for name in rec._fields if name in _OPTIONAL)
+    for kind, rec in _RECORDS.items()
+}
+_OPTIONAL_NAMES = {
+    rec: tuple(name for name in rec._fields if name in _OPTIONAL) for rec in _RECORDS.values()
 }
 
 _packer = msgpack.Packer(use_bin_type=True)
@@ -283,6 +301,9 @@ def encode(msg: NamedTuple) -> bytes:
     record = type(msg)
     body: dict[str, Any] = {"v": SCHEMA_VERSION, "kind": _KIND_OF[record]}
     body.update(zip(record._fields, msg, strict=True))
+    for name in _OPTIONAL_NAMES.get(record, ()):
+        if body[name] is None:
+            del body[name]
     return _packer.pack(body)
 
 
@@ -306,9 +327,13 @@ def decode(payload: bytes | bytearray | memoryview, expect: type | None = None) 
         want = _KIND_OF[expect] if expect is not None else "a known kind"
         raise ProtocolError("wrong_kind", f"kind = {kind!r}, expected {want}")
     try:
-        return record._make([check(body[name]) for name, check in _SCHEMAS[kind]])
+        values = [check(body[name]) for name, check in _SCHEMAS[kind]]
     except KeyError as exc:
         raise ProtocolError("missing_field", str(exc.args[0])) from None
+    for name, check in _OPTIONAL_OF[kind]:
+        value = body.get(name)
+        values.append(None if value is None else check(value))
+    return record._make(values)
 
 
 # --- receiving -----------------------------------------------------------------------------

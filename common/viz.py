@@ -26,6 +26,7 @@ import rerun.blueprint as rrb
 from rerun.chunk import RrdReader
 
 from common.errors import ConfigError, TelerehabError
+from common.protocol import SAFETY_STATES
 
 log = logging.getLogger(__name__)
 
@@ -41,8 +42,7 @@ DEFAULT_GRPC_PORT = 9876
 RECORDING_NAMESPACE = uuid.uuid5(uuid.NAMESPACE_URL, "https://telerehab/rerun-recording")
 # the two network directions the relay reports and the blueprint shows
 DIRECTIONS = ("m2s", "s2m")
-# `common.protocol.SAFETY_STATES`, repeated here so the viewer's state lanes get fixed colours
-SAFETY_STATES = ("RUN", "DEGRADED", "HOLD", "STOPPED")
+# lane colours of RUN, DEGRADED, HOLD, STOPPED (common.protocol.SAFETY_STATES) [0xRRGGBBAA]
 SAFETY_COLORS = (0x4CAF50FF, 0xFFC107FF, 0xFF7043FF, 0xE53935FF)
 TIMELINE = "sim_time"
 WALL_TIMELINE = "wall_time"
@@ -587,8 +587,9 @@ class RerunLogger:
 
     `log_rows(source, columns)` takes a batch of trace rows (the columns of `MASTER_COLUMNS` or
     `SLAVE_COLUMNS`) and sends each entity with one `send_columns`. A batch costs one call per
-    entity (~60 µs each), so a real-time loop passes `defer=True` and calls `pump()` once per
-    tick: the sends are then spread over the following ticks and no tick pays for a whole batch.
+    entity (40-150 µs each, ~31 for master + slave), so a real-time loop passes `defer=True`
+    and calls `pump()` once per tick: the work is then spread over the following ticks and no
+    tick pays for a whole batch (docs/RERUN.md, "Cost at 1 kHz").
     """
 
     def __init__(
@@ -1127,6 +1128,8 @@ class RerunLogger:
         self, direction: str, text: str, *, sim_time_s: float | None = None
     ) -> None:
         """The current netem settings of one direction: a text document, and an event line."""
+        if not _ROLE_RE.match(direction):
+            raise ValueError(f"network direction {direction!r} must be a simple name like 'm2s'")
         with self._lock:
             if not self.enabled:
                 return

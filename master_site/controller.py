@@ -65,8 +65,8 @@ class HjiRbfController:
 
         Every centre is c_j·[1, 1, 1, 1], so ‖ξ - c_j·1‖² = ‖ξ‖² - 2 c_j Σξ + 4 c_j²: with
         the per-node terms precomputed, a node costs one multiply, two subtractions and an
-        exp. The terms are of order c_j² ≤ 10, so the rounding error is that of the direct
-        sum of squares (a few 1e-16 relative in the exponent).
+        exp. The expansion's rounding error in the exponent is a few ε·4c_j²/(2b²): below
+        1e-17 for the defaults (|c_j| ≤ 1.5, b = 10), under the last bit of σ.
         """
         k = self._inv_2b2
         total = e1 + e2 + de1 + de2

@@ -11,6 +11,13 @@ from __future__ import annotations
 import math
 
 from common.config import Config
+from common.coupling import (
+    TherapistAdmittance,
+    WaveBudget,
+    WaveFilter,
+    master_port,
+    wave_energy,
+)
 from common.plant import Arm, State
 from common.protocol import Inbox, MasterState, SlaveState, encode
 from common.traces import TraceBuffer
@@ -25,6 +32,7 @@ MASTER_COLUMNS = (
     "Delta1_Nm", "Delta2_Nm", "d1_Nm", "d2_Nm",
     "x_m", "y_m", "dx_mps", "dy_mps", "ddx_mps2", "ddy_mps2",
     "fb_fe_x_N", "fb_fe_y_N", "fb_age_ms", "fb_seq",
+    "fr_x_N", "fr_y_N", "qa1_rad", "qa2_rad",
 )  # fmt: skip
 
 
@@ -62,6 +70,16 @@ class MasterCore:
         self._prev_dx: tuple[float, float] | None = None
         self._qd = trajectory.sample(0.0)
         self._ee = self._end_effector()
+        # bilateral: the therapist yields to the reflected force f_r (SPEC §6)
+        bil = cfg.bilateral
+        self.mode = bil.mode
+        self.admittance = TherapistAdmittance(bil, self.dt) if bil.mode != "off" else None
+        self._reflect_gain = bil.reflect_gain
+        self._b = bil.wave_impedance_Ns_per_m
+        self._wave_budget = WaveBudget()
+        self._wave_filter = WaveFilter(bil.wave_filter_hz, self.dt)
+        self._wave_u: tuple[float, float] | None = (0.0, 0.0) if bil.mode == "wave" else None
+        self.wave_sent_J = 0.0
 
     @property
     def t(self) -> float:
@@ -85,12 +103,14 @@ class MasterCore:
         """The state at t_k as a master_state payload."""
         q1, q2, w1, w2 = self.state
         x, y, dx, dy, ddx, ddy = self._ee
+        qa = self.admittance.q if self.admittance is not None else (0.0, 0.0)
         self.sent += 1
         return encode(
             MasterState(
                 self.k, self.boot_ns, self.t, send_ns,
-                (q1, q2), (w1, w2), (self._qd[0], self._qd[1]),
+                (q1, q2), (w1, w2), (self._qd[0] + qa[0], self._qd[1] + qa[1]),
                 (x, y), (dx, dy), (ddx, ddy),
+                self._wave_u, self.wave_sent_J if self._wave_u is not None else None,
             )
         )  # fmt: skip
 
@@ -108,19 +128,55 @@ class MasterCore:
         if lost:
             self.feedback_lost_ticks += 1
 
+    def _reflected_force(self, fb: SlaveState | None, dx: float, dy: float) -> tuple[float, float]:
+        """f_r, the force the channel applies on the therapist [N]; in wave mode also the
+        next forward wave u_M (sent with the next state), from the same v_M."""
+        if self.mode == "direct":
+            if fb is None:
+                return 0.0, 0.0
+            g = self._reflect_gain
+            return g * fb.f_e_N[0], g * fb.f_e_N[1]
+        v = (0.0, 0.0)
+        if fb is not None and fb.wave is not None and fb.wave_energy_J is not None:
+            v = self._wave_budget.take(fb.wave, fb.wave_energy_J, self.dt)
+        v = self._wave_filter(v)
+        (Fx, Fy), u = master_port(self._b, (dx, dy), v)
+        self._wave_u = u
+        self.wave_sent_J += wave_energy(u, self.dt)
+        return -Fx, -Fy
+
+    def _commanded(
+        self, fb: SlaveState | None, q1: float, q2: float, dx: float, dy: float
+    ) -> tuple[tuple[float, float, float, float, float, float], float, float]:
+        """q_d' = q_d + q_a: the training trajectory after the therapist yielded to f_r."""
+        adm = self.admittance
+        qd = self._qd
+        if adm is None:
+            return qd, 0.0, 0.0
+        fx, fy = self._reflected_force(fb, dx, dy)
+        tau1, tau2 = self.arm.jacobian_transpose_force(q1, q2, fx, fy)
+        a1, a2 = adm.accel(0, tau1), adm.accel(1, tau2)
+        cmd = (
+            qd[0] + adm.q[0], qd[1] + adm.q[1], qd[2] + adm.dq[0], qd[3] + adm.dq[1],
+            qd[4] + a1, qd[5] + a2,
+        )  # fmt: skip
+        adm.step(tau1, tau2)
+        return cmd, fx, fy
+
     def step(self) -> None:
         """Control law at t_k, one RK4 step to t_(k+1), one trace row."""
         q = self.state
         q1, q2, w1, w2 = q
-        qd = self._qd
         dt = self.dt
         t = self.k * dt
         arm = self.arm
+        x, y, dx, dy, ddx, ddy = self._ee
+        fb = self.inbox.latest
+        qa1, qa2 = self.admittance.q if self.admittance is not None else (0.0, 0.0)
+        qd, fr_x, fr_y = self._commanded(fb, q1, q2, dx, dy)
         tau1, tau2, u1, u2, ws1, ws2, W_norm = self.controller.update(q, qd, dt)
         Delta1, Delta2, d1, d2 = arm.uncertainty(q1, q2, w1, w2)
-        x, y, dx, dy, ddx, ddy = self._ee
         self._watch_feedback(t)
-        fb = self.inbox.latest
         if fb is None:
             fe_x = fe_y = age_ms = math.nan
             fb_seq = -1.0
@@ -132,7 +188,7 @@ class MasterCore:
             (
                 t, q1, q2, w1, w2, qd[0], qd[1], qd[2], qd[3],
                 tau1, tau2, u1, u2, ws1, ws2, W_norm, Delta1, Delta2, d1, d2,
-                x, y, dx, dy, ddx, ddy, fe_x, fe_y, age_ms, fb_seq,
+                x, y, dx, dy, ddx, ddy, fe_x, fe_y, age_ms, fb_seq, fr_x, fr_y, qa1, qa2,
             )
         )  # fmt: skip
         self.state = arm.step(q, tau1, tau2, dt)

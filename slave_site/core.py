@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 
 from common.config import Config
+from common.coupling import WaveBudget, WaveFilter, slave_port, wave_energy
 from common.plant import Arm
 from common.protocol import SAFETY_STATES, Inbox, MasterState, SlaveState, encode
 from common.traces import TraceBuffer
@@ -28,6 +29,7 @@ SLAVE_COLUMNS = (
     "s_x", "s_y", "V",
     "qs1_rad", "qs2_rad",
     "master_seq", "master_age_ms", "safety", "link_gap_ms",
+    "xcmd_x_m", "xcmd_y_m", "dxcmd_x_mps", "dxcmd_y_mps",
 )  # fmt: skip
 
 
@@ -58,6 +60,17 @@ class SlaveCore:
         self._x_hold = (x, y)
         self._x_resume: tuple[float, float] | None = None
         self._alpha_resume = 0.0
+        # wave coupling: the slave integrates the velocity the waves command
+        bil = cfg.bilateral
+        self._wave = bil.mode == "wave"
+        self._b = bil.wave_impedance_Ns_per_m
+        self._drift_gain = bil.drift_gain_per_s
+        self._wave_budget = WaveBudget()
+        self._wave_filter = WaveFilter(bil.wave_filter_hz, self.dt)
+        self._wave_v: tuple[float, float] | None = (0.0, 0.0) if self._wave else None
+        self.wave_sent_J = 0.0
+        self._x_cmd = (x, y)
+        self._dx_cmd = (0.0, 0.0)
         self.trace = TraceBuffer(SLAVE_COLUMNS)
         self.safety = "RUN"
         self.k = 0
@@ -83,6 +96,7 @@ class SlaveCore:
                 (x, y), (dx, dy), self._x_ref, self._fe,
                 (self.impedance.H_hat[0], self.impedance.H_hat[1]), self._q,
                 self.safety, -1 if fb is None else fb.seq,
+                self._wave_v, self.wave_sent_J if self._wave_v is not None else None,
             )
         )  # fmt: skip
 
@@ -107,6 +121,28 @@ class SlaveCore:
         lx, ly = self._U_last
         return lx + w * (ux - lx), ly + w * (uy - ly)
 
+    def _wave_reference(
+        self, m: MasterState | None, xM: float, yM: float, fx: float, fy: float
+    ) -> tuple[float, float, float, float, float, float]:
+        """Wave mode: the reference is the integral of the velocity the waves command, pulled
+        slowly towards the master's position against drift; computes the backward wave."""
+        dt = self.dt
+        u = (0.0, 0.0)
+        if m is not None and m.wave is not None and m.wave_energy_J is not None:
+            u = self._wave_budget.take(m.wave, m.wave_energy_J, dt)
+        u = self._wave_filter(u)
+        (vx, vy), v = slave_port(self._b, u, (-fx, -fy))
+        self._wave_v = v
+        self.wave_sent_J += wave_energy(v, dt)
+        cx, cy = self._x_cmd
+        if m is not None and self._drift_gain > 0.0:
+            vx += self._drift_gain * (xM - cx)
+            vy += self._drift_gain * (yM - cy)
+        px, py = self._dx_cmd
+        self._dx_cmd = (vx, vy)
+        self._x_cmd = (cx + vx * dt, cy + vy * dt)
+        return cx, cy, vx, vy, (vx - px) / dt, (vy - py) / dt
+
     def step(self) -> None:
         """Impedance law at t_k on the newest master sample, RK4 to t_(k+1), one trace row."""
         dt = self.dt
@@ -124,6 +160,8 @@ class SlaveCore:
         state = self.state
         x, y, dx, dy = state
         fx, fy = self._fe
+        if self._wave:
+            xM, yM, dxM, dyM, ddxM, ddyM = self._wave_reference(m, xM, yM, fx, fy)
         imp = self.impedance
         Hx, Hy = imp.H_hat  # Ĥ at t_k, before this tick's update
         sup = self.supervisor
@@ -137,6 +175,7 @@ class SlaveCore:
             Ux, Uy = self._hold_command(x, y, dx, dy, fx, fy, w, alpha)
             self._alpha_resume = alpha
             (xm_x, xm_y), (dxm_x, dxm_y), s_x, s_y = self._x_hold, (0.0, 0.0), 0.0, 0.0
+            cmd = (xm_x, xm_y, 0.0, 0.0)
         else:
             if before == HOLD:
                 # back from a hold: the reference glides from the hold pose, with δ = 0
@@ -153,6 +192,7 @@ class SlaveCore:
             else:
                 self._x_resume = None
             adapt = ramp is None
+            cmd = (xM, yM, dxM, dyM)
             Ux, xm_x, dxm_x, _, _, s_x = imp.axis(0, xM, dxM, ddxM, x, dx, fx, dt, adapt)
             Uy, xm_y, dxm_y, _, _, s_y = imp.axis(1, yM, dyM, ddyM, y, dy, fy, dt, adapt)
             if ramp is not None:
@@ -170,7 +210,7 @@ class SlaveCore:
                 t, x, y, dx, dy, xm_x, xm_y, dxm_x, dxm_y,
                 *received, fx, fy, Hx, Hy, Ux, Uy,
                 s_x, s_y, V, q1, q2,
-                master_seq, age_ms, float(SAFETY_STATES.index(safety)), gap_s * 1e3,
+                master_seq, age_ms, float(SAFETY_STATES.index(safety)), gap_s * 1e3, *cmd,
             )
         )  # fmt: skip
         force = self.patient.force

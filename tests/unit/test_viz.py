@@ -120,6 +120,14 @@ def test_parse_invalid_names_value_and_forms(text: str) -> None:
     assert "connect=URL" in message and "save=PATH" in message
 
 
+def test_spec_checks_itself() -> None:
+    with pytest.raises(ConfigError, match="path"):
+        RerunSpec(mode="save")
+    with pytest.raises(ConfigError, match="mode"):
+        RerunSpec(mode="record")  # type: ignore[arg-type]
+    assert not RerunSpec().enabled and RerunSpec(mode="spawn").enabled
+
+
 def test_for_child_joins_the_parents_viewer_or_server() -> None:
     assert parse_rerun_spec("spawn").for_child() == RerunSpec(mode="connect", url=DEFAULT_URL)
     assert parse_rerun_spec("serve=9999").for_child() == RerunSpec(
