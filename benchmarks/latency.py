@@ -1,6 +1,6 @@
 """One-way master → netem relay → slave latency at zero impairment, against raw UDP.
 
-    python benchmarks/latency.py [--samples 5000] [--warmup 500] [--rounds 3]
+    python benchmarks/latency.py [--samples 6000] [--blocks 10] [--warmup 200]
                                  [--stacks zenoh,udp,zenoh-noll] [--json FILE]
 
 What runs (every process its own, on loopback, all started here and ended in `finally`):
@@ -15,14 +15,19 @@ What runs (every process its own, on loopback, all started here and ended in `fi
 
 Latency = receiver's `time.monotonic_ns()` on arrival − the sender's `time.monotonic_ns()`
 just before it encodes the message (one clock for the whole host: exact one-way figures).
-Two spacings, each for every stack in the same round (the order alternates per round):
+Two spacings, each for every stack:
 - back to back: the next message leaves when the previous one has arrived; the receiver acks
   over a direct UDP socket after taking its timestamp, so the ack is off the measured path;
 - 1 kHz: the sender paces to absolute deadlines with `common.clock.Pacer` (sleep, then spin
   the last 300 µs), as the sites do.
-Each phase sends warm-up + samples messages; the warm-up ones are dropped. The ratio
-zenoh/udp is taken per round (same round, same spacing) and summarised as median [range].
-Issue 3 targets: ratio ≤ 3 at both spacings; back to back p50 ≤ 100 µs, p99 ≤ 300 µs.
+The machine is shared, so the stacks are measured interleaved: the samples of a stack and
+spacing are taken in `blocks` blocks (each block: warm-up messages, dropped, then
+samples/blocks measured ones), and every block goes round all stacks before the next one
+(the order alternating), so each stack sees the same spells of load. Figures are pooled over
+the blocks (`samples` per stack and spacing); the spread is the range of the per-block
+figures. The ratio zenoh/udp is that of the pooled quantiles, with the range of the per-block
+ratios (same block, same spacing). Issue 3 targets: ratio ≤ 3 at both spacings; back to
+back p50 ≤ 100 µs, p99 ≤ 300 µs.
 """
 
 from __future__ import annotations
@@ -32,6 +37,7 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -46,7 +52,6 @@ from _common import (
     latency_us,
     machine_note,
     other_processes_cpu,
-    spread,
     summary,
 )
 
@@ -63,9 +68,11 @@ def build_parser() -> argparse.ArgumentParser:
         "impairment, back to back and at 1 kHz, against raw UDP through a Python UDP relay "
         "measured in the same run. Prints p50/p99 [µs] and the zenoh/udp ratio.",
     )
-    p.add_argument("--samples", type=int, default=5000, help="measured messages per phase")
-    p.add_argument("--warmup", type=int, default=500, help="messages dropped at phase start")
-    p.add_argument("--rounds", type=int, default=3, help="rounds (every stack, both spacings)")
+    p.add_argument(
+        "--samples", type=int, default=6000, help="measured messages per stack and spacing"
+    )
+    p.add_argument("--blocks", type=int, default=10, help="interleaved blocks they are taken in")
+    p.add_argument("--warmup", type=int, default=200, help="messages dropped at block start")
     p.add_argument(
         "--stacks",
         default="zenoh,udp,zenoh-noll",
@@ -105,78 +112,81 @@ def main(argv: list[str] | None = None) -> int:
     print(f"machine: {machine_note()}")
     busy = other_processes_cpu(set(), 1.0)
     print("other busy processes:", ", ".join(f"{n} {p:.0f}%" for n, p in busy) or "none")
-    n = args.samples + args.warmup
+    per_block = -(-args.samples // args.blocks)
+    n = per_block + args.warmup
     modes = {"b2b": "b2b", "1khz": f"period:{args.period_us * 1000}"}
-    # results[stack][spacing] = per-round summaries
-    results: dict[str, dict[str, list[dict[str, float]]]] = {
-        s: {sp: [] for sp in SPACINGS} for s in names
-    }
-    lost: dict[str, int] = {s: 0 for s in names}
+    # lat[stack][spacing] = per-block latency arrays [µs]
+    lat: dict[str, dict[str, list[np.ndarray]]] = {s: {sp: [] for sp in SPACINGS} for s in names}
+    lost: dict[str, int] = dict.fromkeys(names, 0)
     started = time.perf_counter()
     with Children() as children, CpuSampler(children) as cpu:
         stacks = [make_stack(children, s) for s in names]
         print(f"started {len(stacks)} stacks in {time.perf_counter() - started:.1f} s")
         phase = 0
-        for r in range(args.rounds):
-            order = stacks if r % 2 == 0 else stacks[::-1]
+        for b in range(args.blocks):
+            order = stacks if b % 2 == 0 else stacks[::-1]
             for spacing in SPACINGS:
                 for st in order:
                     phase += 1
                     rec = st.run_phase(phase, modes[spacing], n)
-                    lat = latency_us(rec, args.warmup)
                     lost[st.name] += int(rec["sent"]) - len(rec["seq"])
-                    results[st.name][spacing].append(summary(lat))
-            print(f"round {r + 1}/{args.rounds} done ({time.perf_counter() - started:.0f} s)")
+                    lat[st.name][spacing].append(latency_us(rec, args.warmup))
+            print(
+                f"block {b + 1}/{args.blocks} done ({time.perf_counter() - started:.0f} s)",
+                flush=True,
+            )
     wall = time.perf_counter() - started
+    pooled = {s: {sp: summary(np.concatenate(lat[s][sp])) for sp in SPACINGS} for s in names}
+    blocks = {s: {sp: [summary(x) for x in lat[s][sp]] for sp in SPACINGS} for s in names}
     print()
     print(
-        f"one-way latency [µs], {args.samples} samples per phase after {args.warmup} warm-up, "
-        f"{args.rounds} rounds: median over rounds [min-max]"
+        f"one-way latency [µs]: pooled over {args.blocks} interleaved blocks of {per_block} "
+        f"(after {args.warmup} warm-up each) [range of the per-block figures]"
     )
-    print(f"{'stack':<15}{'spacing':<8}" + "".join(f"{q:>18}" for q in QUANTS) + f"{'max':>20}")
+    print(f"{'stack':<15}{'spacing':<8}{'n':>6}" + "".join(f"{q:>16}" for q in QUANTS) + "     max")
     for s in names:
         for sp in SPACINGS:
-            rounds = results[s][sp]
-            row = [spread([x[q] for x in rounds]) for q in ("p50", "p90", "p99", "p999", "max")]
-            print(f"{s:<15}{sp:<8}" + "".join(f"{c:>18}" for c in row[:4]) + f"{row[4]:>20}")
+            cells = []
+            for q in ("p50", "p90", "p99", "p999"):
+                v = [x[q] for x in blocks[s][sp]]
+                cells.append(f"{pooled[s][sp][q]:.0f} [{min(v):.0f}-{max(v):.0f}]")
+            print(
+                f"{s:<15}{sp:<8}{pooled[s][sp]['n']:>6}"
+                + "".join(f"{c:>16}" for c in cells)
+                + f"{pooled[s][sp]['max']:>8.0f}"
+            )
     print(f"messages lost: {lost}")
     print()
-    ratios: dict[str, dict[str, dict[str, list[float]]]] = {}
+    ratios: dict[str, dict[str, dict[str, Any]]] = {}
     if "udp" in names:
-        print("ratio against udp, same round and spacing: median over rounds [min-max]")
+        print("ratio against udp at the same spacing: pooled [range of the per-block ratios]")
         for s in (x for x in names if x != "udp"):
             ratios[s] = {}
             for sp in SPACINGS:
-                ratios[s][sp] = {
-                    q: [
-                        a[q] / b[q] for a, b in zip(results[s][sp], results["udp"][sp], strict=True)
+                ratios[s][sp] = {}
+                cells = []
+                for q in ("p50", "p99"):
+                    per = [
+                        a[q] / b[q] for a, b in zip(blocks[s][sp], blocks["udp"][sp], strict=True)
                     ]
-                    for q in ("p50", "p99")
-                }
-                r50, r99 = ratios[s][sp]["p50"], ratios[s][sp]["p99"]
-                print(
-                    f"  {s}/udp {sp:<5} p50 {np.median(r50):.2f} [{min(r50):.2f}-{max(r50):.2f}]"
-                    f"   p99 {np.median(r99):.2f} [{min(r99):.2f}-{max(r99):.2f}]"
-                )
+                    r = pooled[s][sp][q] / pooled["udp"][sp][q]
+                    ratios[s][sp][q] = {"pooled": r, "blocks": per}
+                    cells.append(f"{q} {r:5.2f} [{min(per):.2f}-{max(per):.2f}]")
+                print(f"  {s + '/udp':<19}{sp:<6}" + "   ".join(cells))
         print()
     if "zenoh" in names:
-        print("issue 3 targets (median over rounds):")
-        b2b = results["zenoh"]["b2b"]
-        p50 = float(np.median([x["p50"] for x in b2b]))
-        p99 = float(np.median([x["p99"] for x in b2b]))
-        print(
-            f"  back to back p50 {p50:.0f} µs (target <= {TARGET_B2B_P50_US:.0f}): "
-            f"{'met' if p50 <= TARGET_B2B_P50_US else 'NOT met'}"
-        )
-        print(
-            f"  back to back p99 {p99:.0f} µs (target <= {TARGET_B2B_P99_US:.0f}): "
-            f"{'met' if p99 <= TARGET_B2B_P99_US else 'NOT met'}"
-        )
+        z = pooled["zenoh"]["b2b"]
+        print("issue 3 targets (pooled):")
+        for q, target in (("p50", TARGET_B2B_P50_US), ("p99", TARGET_B2B_P99_US)):
+            print(
+                f"  back to back {q} {z[q]:.0f} µs (target <= {target:.0f}): "
+                f"{'met' if z[q] <= target else 'NOT met'}"
+            )
         if "zenoh" in ratios:
             for sp in SPACINGS:
-                r = float(np.median(ratios["zenoh"][sp]["p50"]))
+                r = ratios["zenoh"][sp]["p50"]["pooled"]
                 print(
-                    f"  ratio p50 {sp} {r:.2f} (target <= {TARGET_RATIO:.0f}): "
+                    f"  ratio zenoh/udp p50 {sp} {r:.2f} (target <= {TARGET_RATIO:.0f}): "
                     f"{'met' if r <= TARGET_RATIO else 'NOT met'}"
                 )
     print(cpu.report())
@@ -188,7 +198,8 @@ def main(argv: list[str] | None = None) -> int:
                     "machine": machine_note(),
                     "cpu": cpu.report(),
                     "args": vars(args),
-                    "results": results,
+                    "pooled": pooled,
+                    "blocks": blocks,
                     "ratios": ratios,
                     "lost": lost,
                 },

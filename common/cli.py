@@ -58,6 +58,32 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from common.sweep import conditions_table, parse_sweep, run_sweep
+
+    path = Path(args.file)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"cannot read sweep file '{path}': {exc.strerror}") from exc
+    spec = parse_sweep(text, str(path), args.config)
+    if args.dry_run:
+        for row in conditions_table(spec.conditions):
+            print(json.dumps(row))
+        return 0
+    out = Path(args.out)
+    try:
+        rows = run_sweep(
+            spec, out, transport=args.transport, jobs=args.jobs, progress=not args.quiet
+        )
+    except KeyboardInterrupt:
+        print(f"telerehab: sweep interrupted; finished runs kept in {out}/ (run again to resume)",
+              file=sys.stderr)  # fmt: skip
+        return 130
+    print(f"{len(rows)} runs; results in {out}/: results.csv, results.parquet, summary.md, plots/")
+    return 0
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     from rich.console import Console
 
@@ -281,6 +307,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no live status table")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.set_defaults(func=_cmd_run)
+
+    p = sub.add_parser(
+        "sweep",
+        help="run a grid of conditions (delay, loss, coupling, patient, ...) in parallel",
+        description="Run every condition of a sweep file in parallel (in-process by default, "
+        "the same channel model as the relay), resumable; writes results.csv/.parquet, plots "
+        "and summary.md. See examples/sweep_*.toml.",
+    )
+    p.add_argument("file", help="sweep file (TOML)")
+    p.add_argument("--out", default="out/sweep", metavar="DIR", help="(default: %(default)s)")
+    p.add_argument("--config", metavar="FILE", help="base config file under the sweep's base")
+    p.add_argument("--transport", choices=("inproc", "zenoh"), default="inproc")
+    p.add_argument("--jobs", type=int, metavar="N", help="parallel runs (default: all cores)")
+    p.add_argument("--dry-run", action="store_true", help="list the conditions and stop")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_sweep)
 
     p = sub.add_parser("config", help="show the fully resolved configuration")
     csub = p.add_subparsers(dest="config_command", required=True, metavar="ACTION")

@@ -10,6 +10,7 @@ channel model and seeds, so its traces are bit-identical to this engine's.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -97,6 +98,10 @@ class RunResult:
         )
 
 
+def _finite(state: tuple[float, ...]) -> bool:
+    return math.isfinite(sum(state))
+
+
 def run_inproc(cfg: Config, trajectory: Trajectory | None = None) -> RunResult:
     """Run master, channels and slave for cfg.run.duration_s of virtual time."""
     trajectory = trajectory if trajectory is not None else load_trajectory(cfg)
@@ -108,6 +113,8 @@ def run_inproc(cfg: Config, trajectory: Trajectory | None = None) -> RunResult:
     start = time.perf_counter()
     for k in range(cfg.run.n_ticks):
         now = k * dt_ns
+        if k % 500 == 0 and not (_finite(master.state) and _finite(slave.state)):
+            break  # diverged: nothing after this is physics (the metrics flag it unstable)
         push("m2s", master.outgoing(now), None, now)
         push("s2m", slave.outgoing(now), None, now)
         for payload, attachment in pop_due("m2s", now):

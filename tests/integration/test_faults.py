@@ -91,7 +91,7 @@ def first_hold_after(s: dict[str, np.ndarray], tick: int) -> tuple[int, int]:
     hold = tick + int(np.argmax(state[tick:] == HOLD))
     assert state[hold] == HOLD, "the slave never held"
     gap = s["link_gap_ms"]
-    fresh = hold - int(round(gap[hold]))
+    fresh = hold - round(gap[hold])
     return fresh, hold
 
 
@@ -165,8 +165,8 @@ def test_master_restarted_mid_run(procs: Processes, tmp_path: Path, watch_factor
     watch.wait_tick("master", 1500)
     p["master"].signal(signal.SIGKILL)
     p["master"].popen.wait(10)
-    again = procs.start("master2", "master_site", "-e", endpoint, "--duration", "3",
-                        *common_args("restart", tmp_path / "again", "master", "realtime"))  # fmt: skip
+    again_args = common_args("restart", tmp_path / "again", "master", "realtime")
+    again = procs.start("master2", "master_site", "-e", endpoint, "--duration", "3", *again_args)
     again.wait_ready()
     assert again.wait(60) == 0, again.output
     assert p["slave"].wait(60) == 0, p["slave"].output

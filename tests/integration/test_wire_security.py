@@ -83,7 +83,7 @@ def valid_payload(seq: int) -> bytes:
             (1.2, 0.9),
             (0.0, 0.0),
             (0.0, 0.0),
-        )  # fmt: skip
+        )
     )
 
 

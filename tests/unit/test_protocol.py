@@ -129,7 +129,9 @@ valid = st.builds(
 anything = st.recursive(
     st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1) | st.floats() | st.text()
     | st.binary(),
-    lambda children: st.lists(children, max_size=6) | st.dictionaries(st.text(), children, max_size=6),
+    lambda children: (
+        st.lists(children, max_size=6) | st.dictionaries(st.text(), children, max_size=6)
+    ),
     max_leaves=20,
 )  # fmt: skip
 FIELDS = [*MASTER._fields, "v", "kind"]
@@ -177,7 +179,8 @@ def test_fuzz_decoder_and_inbox(payload: bytes) -> None:
     except ProtocolError as exc:
         assert exc.reason
     else:
-        assert all(math.isfinite(v) for pair in msg[4:] for v in pair)
+        pairs = [p for p in msg[4:] if isinstance(p, tuple)]
+        assert all(math.isfinite(v) for pair in pairs for v in pair)
     before = FUZZ_INBOX.arrived
     FUZZ_INBOX.offer(payload, 10**18)
     FUZZ_SENT[0] += 1

@@ -1,0 +1,379 @@
+"""`telerehab sweep`: run a grid (or list) of conditions, in parallel, resumable.
+
+A sweep file is TOML:
+
+    [sweep]
+    name = "delay"
+    base = { "run.duration_s" = 20.0, "safety.enabled" = false }   # every run
+    [sweep.grid]                          # every combination of these
+    "network.delay_ms" = [0, 50, 100]     # one-way delay of each direction (RTT = 2x)
+    "bilateral.mode" = ["direct", "wave"]
+    seed = [0, 1]
+    [[sweep.runs]]                        # and/or explicit runs
+    "bilateral.mode" = "off"
+
+Keys are config keys (`section.key`), `seed`, or the network shorthands `network.delay_ms`,
+`network.jitter_ms`, `network.distribution`, `network.loss_percent`,
+`network.loss_model` ("random" or "gemodel", whose bad state then holds 1/r = 1/(30 %) ≈ 3
+messages), which build the same tc netem words for both directions (`network.m2s` /
+`network.s2m` may also be given whole).
+
+Each finished run is appended to `rows.jsonl` at once, so Ctrl-C keeps what finished and
+running the same sweep again skips it. At the end `results.csv`, `results.parquet`, plots and
+`summary.md` are written from every finished row.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import itertools
+import json
+import logging
+import math
+import os
+import time
+import tomllib
+from collections.abc import Iterable
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from pathlib import Path
+from typing import Any
+
+from common.config import Config, config_from_dict, config_to_dict, load_config, parse_overrides
+from common.errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+SHORTHANDS = (
+    "network.delay_ms",
+    "network.jitter_ms",
+    "network.distribution",
+    "network.loss_percent",
+    "network.loss_model",
+)
+ROWS_FILE = "rows.jsonl"
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class Condition:
+    """One run of a sweep: its settings (as written in the sweep file) and its id."""
+
+    settings: tuple[tuple[str, Any], ...]
+
+    @property
+    def id(self) -> str:
+        text = json.dumps(dict(self.settings), sort_keys=True, default=str)
+        return hashlib.sha1(text.encode()).hexdigest()[:12]
+
+    def as_dict(self) -> dict[str, Any]:
+        return dict(self.settings)
+
+
+def netem_words(settings: dict[str, Any]) -> str:
+    """tc netem words for one direction from the network shorthands."""
+    words = []
+    delay = float(settings.get("network.delay_ms", 0) or 0)
+    jitter = float(settings.get("network.jitter_ms", 0) or 0)
+    if delay or jitter:
+        words.append(f"delay {delay:g}ms")
+        if jitter:
+            words.append(f"{jitter:g}ms")
+            dist = settings.get("network.distribution")
+            if dist:
+                words.append(f"distribution {dist}")
+    loss = float(settings.get("network.loss_percent", 0) or 0)
+    if loss:
+        model = settings.get("network.loss_model", "random")
+        if model == "gemodel":
+            # bursts: p chosen so the chain's mean loss is `loss` with r = 30 % (mean burst ~3)
+            r = 30.0
+            p = r * loss / (100.0 - loss)
+            words.append(f"loss gemodel {p:g}% {r:g}%")
+        elif model == "random":
+            words.append(f"loss {loss:g}%")
+        else:
+            raise ConfigError(f"network.loss_model must be 'random' or 'gemodel', got {model!r}")
+    return " ".join(words)
+
+
+def condition_config(base: Config, cond: Condition) -> Config:
+    """The full config of one condition."""
+    settings = cond.as_dict()
+    over: list[str] = []
+    data = config_to_dict(base)
+    plain: dict[str, Any] = {}
+    for key, value in settings.items():
+        if key in SHORTHANDS:
+            continue
+        if key == "seed":
+            plain["run.seed"] = value
+        else:
+            plain[key] = value
+    if any(k in settings for k in SHORTHANDS):
+        words = netem_words(settings)
+        plain.setdefault("network.m2s", words)
+        plain.setdefault("network.s2m", words)
+    nested = parse_overrides(over)
+    for key, value in plain.items():
+        node = nested
+        parts = key.split(".")
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+        node[parts[-1]] = value
+    for section, values in nested.items():
+        if section not in data or not isinstance(data[section], dict):
+            raise ConfigError(f"sweep: unknown config section {section!r} in {sorted(nested)}")
+        if not isinstance(values, dict):
+            raise ConfigError(f"sweep: {section!r} needs a key, like {section}.something")
+        data[section] = {**data[section], **values}
+    return config_from_dict(data)
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepSpec:
+    """A parsed sweep file."""
+
+    name: str
+    base: Config
+    conditions: tuple[Condition, ...]
+
+
+def parse_sweep(text: str, source: str = "<sweep>", config_path: str | None = None) -> SweepSpec:
+    """Read a sweep file's text into its base config and list of conditions."""
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{source} is not valid TOML: {exc}") from exc
+    sweep = doc.get("sweep")
+    if not isinstance(sweep, dict):
+        raise ConfigError(f"{source}: needs a [sweep] table")
+    unknown = set(sweep) - {"name", "base", "grid", "runs"}
+    if unknown:
+        raise ConfigError(
+            f"{source}: unknown [sweep] keys {sorted(unknown)}; use name, base, grid, runs"
+        )
+    base_over = sweep.get("base", {})
+    if not isinstance(base_over, dict):
+        raise ConfigError(f"{source}: sweep.base must be a table of config keys")
+    base = load_config(
+        config_path,
+        [f"{k}={json.dumps(v) if isinstance(v, str) else _toml(v)}" for k, v in base_over.items()],
+    )
+    conditions: list[Condition] = []
+    grid = sweep.get("grid", {})
+    if not isinstance(grid, dict):
+        raise ConfigError(f"{source}: sweep.grid must be a table of lists")
+    if grid:
+        keys = list(grid)
+        for key in keys:
+            if not isinstance(grid[key], list) or not grid[key]:
+                raise ConfigError(f"{source}: sweep.grid.{key} must be a non-empty list")
+        for values in itertools.product(*(grid[k] for k in keys)):
+            conditions.append(Condition(tuple(zip(keys, values, strict=True))))
+    for i, run in enumerate(sweep.get("runs", [])):
+        if not isinstance(run, dict):
+            raise ConfigError(f"{source}: sweep.runs[{i}] must be a table")
+        conditions.append(Condition(tuple(run.items())))
+    if not conditions:
+        raise ConfigError(f"{source}: no runs: give sweep.grid and/or [[sweep.runs]]")
+    unique = list(dict.fromkeys(conditions))
+    for cond in unique:  # fail before running anything
+        condition_config(base, cond)
+    return SweepSpec(str(sweep.get("name", Path(source).stem)), base, tuple(unique))
+
+
+def _toml(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml(v) for v in value) + "]"
+    return json.dumps(value)
+
+
+def _summary_row(
+    cond: Condition, cfg: Config, metrics: dict[str, Any], wall_s: float
+) -> dict[str, Any]:
+    """One results row: the condition's settings, the derived network figures, the metrics."""
+    settings = cond.as_dict()
+    delay = float(settings.get("network.delay_ms", 0) or 0)
+    m, s, c = metrics["master"], metrics["slave"], metrics["coupling"]
+
+    def worst(values: list[float] | None) -> float | None:
+        if values is None:
+            return None
+        finite = [v for v in values if v is not None and math.isfinite(v)]
+        return max(finite) if len(finite) == len(values) else math.inf
+
+    row: dict[str, Any] = {"id": cond.id}
+    for key, value in settings.items():
+        row[key] = value
+    row.update(
+        {
+            "mode": cfg.bilateral.mode,
+            "rtt_ms": 2 * delay if "network.delay_ms" in settings else None,
+            "m2s": cfg.network.m2s,
+            "s2m": cfg.network.s2m,
+            "patient": cfg.patient.kind,
+            "trajectory": cfg.trajectory.kind,
+            "seed": cfg.run.seed,
+            "tracking_rms_tail_rad": worst(m["tracking_rms_tail_rad"]),
+            "master_slave_rms_m": worst(s["master_slave_rms_m"]),
+            "peak_contact_force_N": s["peak_contact_force_norm_N"],
+            "force_tracking_rms_N": worst(c["force_tracking_rms_N"]),
+            "channel_energy_injected_J": c["channel_energy_injected_J"],
+            "stable": c["stable"],
+            "unstable_from_s": c["unstable_from_s"],
+            "hold_ticks": s["safety"]["ticks"]["HOLD"],
+            "finite": bool(m["finite"] and s["finite"]),
+            "wall_s": wall_s,
+        }
+    )
+    return row
+
+
+def run_condition_inproc(base: Config, cond: Condition) -> dict[str, Any]:
+    """Run one condition in this process (the pool's work item)."""
+    from common.engine import run_inproc
+
+    cfg = condition_config(base, cond)
+    started = time.perf_counter()
+    result = run_inproc(cfg)
+    metrics = result.metrics({"command": "sweep"})
+    return _summary_row(cond, cfg, metrics, time.perf_counter() - started)
+
+
+def run_condition_zenoh(base: Config, cond: Condition, out_dir: Path) -> dict[str, Any]:
+    """Run one condition as three processes over Zenoh in lockstep."""
+    from common.launcher import LaunchOptions, launch_run
+
+    cfg = condition_config(base, cond)
+    started = time.perf_counter()
+    opts = LaunchOptions(
+        out_dir=out_dir / "runs" / cond.id,
+        session=f"sweep-{cond.id}",
+        clock="lockstep",
+        show_status=False,
+        figures=False,
+    )
+    metrics = launch_run(cfg, opts, {"command": "sweep"})
+    return _summary_row(cond, cfg, metrics, time.perf_counter() - started)
+
+
+def _load_rows(path: Path) -> dict[str, dict[str, Any]]:
+    rows: dict[str, dict[str, Any]] = {}
+    if path.exists():
+        for line in path.read_text(encoding="utf-8").splitlines():
+            if line.strip():
+                row = json.loads(line)
+                rows[row["id"]] = row
+    return rows
+
+
+def run_sweep(
+    spec: SweepSpec,
+    out_dir: Path,
+    *,
+    transport: str = "inproc",
+    jobs: int | None = None,
+    progress: bool = True,
+) -> list[dict[str, Any]]:
+    """Run every unfinished condition, then write the results; returns every finished row."""
+    from rich.progress import (
+        BarColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rows_path = out_dir / ROWS_FILE
+    done = _load_rows(rows_path)
+    todo = [c for c in spec.conditions if c.id not in done]
+    jobs = jobs or (1 if transport == "zenoh" else (os.cpu_count() or 1))
+    log.info(
+        "sweep %s: %d runs, %d already done, %d jobs",
+        spec.name,
+        len(spec.conditions),
+        len(done),
+        jobs,
+    )
+    interrupted = False
+    columns = (
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        TextColumn("{task.completed}/{task.total}"),
+        TimeElapsedColumn(),
+        TextColumn("ETA"),
+        TimeRemainingColumn(),
+    )
+    with (
+        rows_path.open("a", encoding="utf-8") as sink,
+        Progress(*columns, disable=not progress) as bar,
+    ):
+        task = bar.add_task(spec.name, total=len(spec.conditions), completed=len(done))
+
+        def record(row: dict[str, Any]) -> None:
+            done[row["id"]] = row
+            sink.write(json.dumps(row, default=str) + "\n")
+            sink.flush()
+            bar.advance(task)
+
+        try:
+            if transport == "zenoh":
+                for cond in todo:
+                    record(run_condition_zenoh(spec.base, cond, out_dir))
+            else:
+                with ProcessPoolExecutor(max_workers=jobs) as pool:
+                    pending: set[Future[dict[str, Any]]] = {
+                        pool.submit(run_condition_inproc, spec.base, c) for c in todo
+                    }
+                    try:
+                        while pending:
+                            finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                            for fut in finished:
+                                record(fut.result())
+                    except KeyboardInterrupt:
+                        for fut in pending:
+                            fut.cancel()
+                        raise
+        except KeyboardInterrupt:
+            interrupted = True
+    rows = [done[c.id] for c in spec.conditions if c.id in done]
+    write_results(rows, out_dir, spec.name)
+    if interrupted:
+        raise KeyboardInterrupt
+    return rows
+
+
+def write_results(rows: list[dict[str, Any]], out_dir: Path, name: str) -> None:
+    """results.csv, results.parquet, plots/ and summary.md from the finished rows."""
+    import pyarrow as pa
+    import pyarrow.csv as pacsv
+    import pyarrow.parquet as pq
+
+    if not rows:
+        return
+    keys: list[str] = []
+    for row in rows:
+        for key in row:
+            if key not in keys:
+                keys.append(key)
+    table = pa.table({k: [_cell(r.get(k)) for r in rows] for k in keys})
+    pq.write_table(table, out_dir / "results.parquet")
+    pacsv.write_csv(table, out_dir / "results.csv")
+    from common.sweep_report import make_plots, write_summary
+
+    plots = make_plots(rows, out_dir / "plots")
+    write_summary(rows, out_dir / "summary.md", name, plots)
+
+
+def _cell(value: Any) -> Any:
+    if isinstance(value, float) and math.isinf(value):
+        return None
+    return value
+
+
+def conditions_table(conditions: Iterable[Condition]) -> list[dict[str, Any]]:
+    """The conditions as plain dicts (for --dry-run)."""
+    return [{"id": c.id, **c.as_dict()} for c in conditions]

@@ -1,0 +1,197 @@
+"""Plots and a readable summary of a sweep's results (one row per run)."""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+METRICS = (
+    ("tracking_rms_tail_rad", "master tracking RMS, t >= T/2 [rad]", True),
+    ("master_slave_rms_m", "master-slave RMS distance [m]", False),
+    ("peak_contact_force_N", "peak contact force [N]", True),
+    ("force_tracking_rms_N", "force reflection error RMS [N]", True),
+    ("channel_energy_injected_J", "energy injected by the channel [J]", True),
+)
+MODE_STYLE = {"off": ("tab:gray", "s"), "direct": ("tab:red", "o"), "wave": ("tab:blue", "^")}
+
+
+def _num(value: Any) -> float:
+    if value is None:
+        return math.nan
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        return math.nan
+
+
+def _median(values: Iterable[float]) -> float:
+    finite = [v for v in values if not math.isnan(v)]
+    return float(np.median(finite)) if finite else math.nan
+
+
+def _groups(rows: Iterable[dict[str, Any]], *keys: str) -> dict[tuple[Any, ...], list[dict]]:
+    out: dict[tuple[Any, ...], list[dict]] = defaultdict(list)
+    for row in rows:
+        out[tuple(row.get(k) for k in keys)].append(row)
+    return out
+
+
+def _loss(row: dict[str, Any]) -> float:
+    return (
+        _num(row.get("network.loss_percent"))
+        if row.get("network.loss_percent") is not None
+        else 0.0
+    )
+
+
+def make_plots(rows: list[dict[str, Any]], out_dir: Path) -> list[Path]:
+    """Each metric against round-trip delay per mode; heatmaps delay x loss per mode."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths: list[Path] = []
+    with_rtt = [r for r in rows if r.get("rtt_ms") is not None]
+    if not with_rtt:
+        return paths
+    losses = sorted({_loss(r) for r in with_rtt})
+    for key, label, log_y in METRICS:
+        fig = Figure(figsize=(8, 5), dpi=110)
+        FigureCanvasAgg(fig)
+        ax = fig.add_subplot()
+        plotted = False
+        for (mode, loss), group in sorted(
+            _groups(with_rtt, "mode", "network.loss_percent").items(), key=str
+        ):
+            by_rtt = _groups(group, "rtt_ms")
+            rtts = sorted(k[0] for k in by_rtt)
+            ys = [_median(_num(r[key]) for r in by_rtt[(x,)]) for x in rtts]
+            unstable = [not all(r["stable"] for r in by_rtt[(x,)]) for x in rtts]
+            if all(math.isnan(y) for y in ys):
+                continue
+            color, marker = MODE_STYLE.get(str(mode), ("black", "x"))
+            alpha = (
+                1.0
+                if len(losses) == 1
+                else 0.35 + 0.65 * (1 - losses.index(_num(loss or 0)) / max(1, len(losses) - 1))
+            )
+            name = f"{mode}" + (f", loss {loss:g} %" if loss else "")
+            ax.plot(rtts, ys, marker=marker, color=color, alpha=alpha, label=name)
+            ux = [x for x, u in zip(rtts, unstable, strict=True) if u]
+            uy = [y for y, u in zip(ys, unstable, strict=True) if u]
+            if ux:
+                ax.scatter(ux, uy, s=120, facecolors="none", edgecolors="black", linewidths=1.5)
+            plotted = True
+        if not plotted:
+            continue
+        if log_y:
+            ax.set_yscale("log")
+        ax.set_xlabel("round-trip delay [ms]")
+        ax.set_ylabel(label)
+        ax.set_title(f"{label.split(' [')[0]} against round-trip delay (circled: unstable)")
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        path = out_dir / f"{key}_vs_rtt.png"
+        fig.savefig(path)
+        paths.append(path)
+    if len(losses) > 1:
+        for (mode,), group in sorted(_groups(with_rtt, "mode").items(), key=str):
+            rtts = sorted({r["rtt_ms"] for r in group})
+            grid = np.full((len(losses), len(rtts)), np.nan)
+            force = np.full_like(grid, np.nan)
+            for r in group:
+                i, j = losses.index(_loss(r)), rtts.index(r["rtt_ms"])
+                cell = [x for x in group if _loss(x) == losses[i] and x["rtt_ms"] == rtts[j]]
+                grid[i, j] = np.mean([bool(x["stable"]) for x in cell])
+                force[i, j] = _median(_num(x["peak_contact_force_N"]) for x in cell)
+            fig = Figure(figsize=(9, 4), dpi=110)
+            FigureCanvasAgg(fig)
+            for k, (data, title, cmap) in enumerate(
+                ((grid, "fraction stable", "RdYlGn"), (force, "peak contact force [N]", "viridis"))
+            ):
+                ax = fig.add_subplot(1, 2, k + 1)
+                im = ax.imshow(data, origin="lower", aspect="auto", cmap=cmap)
+                ax.set_xticks(range(len(rtts)), [f"{x:g}" for x in rtts], rotation=45, fontsize=7)
+                ax.set_yticks(range(len(losses)), [f"{x:g}" for x in losses])
+                ax.set_xlabel("round-trip delay [ms]")
+                ax.set_ylabel("loss [%]")
+                ax.set_title(f"{mode}: {title}")
+                fig.colorbar(im, ax=ax)
+            fig.tight_layout()
+            path = out_dir / f"heatmap_{mode}.png"
+            fig.savefig(path)
+            paths.append(path)
+    return paths
+
+
+def _fmt(value: float) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "-"
+    if abs(value) >= 100 or value == 0:
+        return f"{value:.0f}"
+    return f"{value:.3g}"
+
+
+def findings(rows: list[dict[str, Any]]) -> list[str]:
+    """The sentences a reader wants first: where each mode stops being stable."""
+    out = []
+    with_rtt = [r for r in rows if r.get("rtt_ms") is not None]
+    for (mode,), group in sorted(_groups(with_rtt, "mode").items(), key=str):
+        stable_rtts = sorted({r["rtt_ms"] for r in group if r["stable"]})
+        unstable_rtts = sorted({r["rtt_ms"] for r in group if not r["stable"]})
+        energy = max((_num(r["channel_energy_injected_J"]) for r in group), default=math.nan)
+        force = max((_num(r["peak_contact_force_N"]) for r in group), default=math.nan)
+        if not unstable_rtts:
+            out.append(
+                f"**{mode}**: stable in all {len(group)} runs up to {max(stable_rtts):g} ms round "
+                f"trip; peak contact force <= {_fmt(force)} N, channel energy injected <= "
+                f"{_fmt(energy)} J."
+            )
+        else:
+            first = min(unstable_rtts)
+            below = [x for x in stable_rtts if x < first]
+            out.append(
+                f"**{mode}**: unstable from {first:g} ms round trip"
+                + (f" (stable up to {max(below):g} ms)" if below else "")
+                + f"; {sum(not r['stable'] for r in group)} of {len(group)} runs unstable."
+            )
+    return out
+
+
+def write_summary(rows: list[dict[str, Any]], path: Path, name: str, plots: list[Path]) -> None:
+    """summary.md: findings, then a table per mode x round trip x loss."""
+    lines = [f"# Sweep `{name}`: {len(rows)} runs", ""]
+    lines += [f"- {f}" for f in findings(rows)] + [""]
+    keys = ("mode", "rtt_ms", "network.loss_percent")
+    lines.append(
+        "| mode | RTT [ms] | loss [%] | runs | stable | tracking RMS [rad] | master-slave RMS [m] "
+        "| peak force [N] | force error [N] | energy injected [J] |"
+    )
+    lines.append("|---|---|---|---|---|---|---|---|---|---|")
+
+    def order(item: tuple[tuple[Any, ...], list[dict]]) -> tuple[str, float, float]:
+        mode, rtt, loss = item[0]
+        return str(mode), _num(rtt) if rtt is not None else -1.0, _num(loss or 0)
+
+    for key, group in sorted(_groups(rows, *keys).items(), key=order):
+        mode, rtt, loss = key
+        med = {m: _median(_num(r[m]) for r in group) for m, _, _ in METRICS}
+        lines.append(
+            f"| {mode} | {_fmt(_num(rtt))} | {_fmt(_num(loss or 0))} | {len(group)} | "
+            f"{sum(bool(r['stable']) for r in group)}/{len(group)} | "
+            + " | ".join(_fmt(med[m]) for m, _, _ in METRICS)
+            + " |"
+        )
+    lines.append("")
+    lines.append("Medians over the runs of each row (seeds, patients, trajectories). A run is "
+                 "unstable from the first tick where the contact force passes 100 N, a state "
+                 "goes non-finite, or the slave leaves reach.")  # fmt: skip
+    if plots:
+        lines += ["", "## Plots", ""] + [f"![{p.stem}](plots/{p.name})" for p in plots]
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
