@@ -247,8 +247,8 @@ class Stack:
 
 # How a Zenoh stack connects sender and receiver:
 # relay    the real netem relay (router; Python callback → channel model → put)
-# patched  the real relay with one change: its callback wakes the timer loop only when a
-#          message is in flight (see `_patched_relay`)
+# patched  the real relay with the timer-loop changes recommended for netem/relay.py
+#          (see `_patched_relay`)
 # pyrelay  a minimal Python Zenoh relay: router, callback → put, nothing else
 # router   a bare Zenoh router (`telerehab router`): routing in Rust, no Python hop; the
 #          receiver subscribes m2s/tx
@@ -368,8 +368,27 @@ def spread(values: Sequence[float]) -> str:
     return f"{float(np.median(v)):.0f} [{min(v):.0f}-{max(v):.0f}]"
 
 
+def code_note() -> str:
+    """The commit measured, and which project files differ from it (the working tree is
+    shared: other engineers' uncommitted edits are part of what runs)."""
+    try:
+        head = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--", "common", "netem", "master_site", "slave_site"],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+        ).stdout.split("\n")
+    except OSError:
+        return "git: n/a"
+    changed = [line[3:] for line in dirty if line.strip()]
+    return f"commit {head}" + (f" + uncommitted {', '.join(changed)}" if changed else "")
+
+
 def machine_note() -> str:
-    """CPU count, model and load average, for the record."""
+    """CPU count, model, load average and the code measured, for the record."""
     model = "?"
     with contextlib.suppress(OSError):
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -377,7 +396,10 @@ def machine_note() -> str:
                 model = line.split(":", 1)[1].strip()
                 break
     load = " ".join(f"{x:.2f}" for x in os.getloadavg())
-    return f"{os.cpu_count()} CPUs ({model}), load average {load}, Python {sys.version.split()[0]}"
+    return (
+        f"{os.cpu_count()} CPUs ({model}), load average {load}, Python "
+        f"{sys.version.split()[0]}, {time.strftime('%Y-%m-%d %H:%M')}; {code_note()}"
+    )
 
 
 def process_cpu_ticks(pid: int, *, reaped_children: bool = False) -> int:
@@ -563,8 +585,9 @@ def _sender(args: argparse.Namespace) -> int:
 
         keys = Keys(args.session)
         session = _zenoh_session(args)
-        block = zenoh.CongestionControl.BLOCK
-        pub = session.declare_publisher(keys.m2s_tx, congestion_control=block)
+        # as the realtime sites since 510909a: DROP (a realtime loop never waits for the net)
+        drop = zenoh.CongestionControl.DROP
+        pub = session.declare_publisher(keys.m2s_tx, congestion_control=drop)
         # as a master does: the relay waits for a subscriber of s2m/rx before its timer loop
         session.declare_subscriber(keys.s2m_rx, lambda _s: None)
         watch = PeerWatch(session, keys.alive("*"))
@@ -759,7 +782,7 @@ def _zrelay(args: argparse.Namespace) -> int:
     session = _zenoh_session(args, mode="router")
     try:
         pub = session.declare_publisher(
-            keys.m2s_rx, congestion_control=zenoh.CongestionControl.BLOCK
+            keys.m2s_rx, congestion_control=zenoh.CongestionControl.DROP
         )
         put = pub.put
 
@@ -778,11 +801,24 @@ def _zrelay(args: argparse.Namespace) -> int:
 
 
 def _patched_relay(argv: Sequence[str]) -> int:
-    """The real relay (`netem.relay.relay_main`) with one change, to measure it: the realtime
-    callback notifies the timer loop only when a message is left in flight. Unpatched, every
-    arrival wakes the timer thread, which then takes the GIL and the lock for nothing when
-    the message was already forwarded from the callback."""
+    """The real relay (`netem.relay.relay_main`) with the two changes this benchmark suite
+    recommends for netem/relay.py, so that their effect can be measured (nothing else
+    differs):
+
+    1. `_on_realtime`'s callback wakes the timer loop (`_wake.notify()`) only when the
+       message it pushed is due before the time the loop sleeps towards. Unpatched, every
+       arrival wakes the timer thread, which then takes the GIL and the lock for nothing.
+    2. `_run_realtime` re-evaluates after every wait instead of spinning to the due time it
+       computed before the wait: unpatched, a wait cut short by a notify is followed by a
+       busy spin of up to the whole remaining time (the relay then burns most of a core at
+       1 kHz with a delay, and holds the GIL while the Zenoh callbacks wait to stamp their
+       arrivals), and the last ~200 µs spin calls `time.sleep(0)`, which lets the callback
+       threads take the GIL.
+    """
     from netem import relay
+    from netem.pair import DIRECTIONS
+
+    never = 1 << 62
 
     def _on_realtime(self: Any, direction: str) -> Callable[[Any], None]:
         def callback(sample: Any) -> None:
@@ -793,12 +829,44 @@ def _patched_relay(argv: Sequence[str]) -> int:
                 self.pair.push(direction, payload, att.to_bytes() if att is not None else None, now)
                 due = self.pair.pop_due(direction, now)
                 self._forward(direction, due)
-                if self.pair.next_due_ns() is not None:
+                nxt = self.pair.next_due_ns()
+                if nxt is not None and nxt < getattr(self, "_timer_target", 0):
                     self._wake.notify()
 
         return callback
 
+    def _run_realtime(self: Any, watch: Any, sites: list[str]) -> None:
+        t0 = time.monotonic_ns()
+        dt_ns = self.cfg.run.dt_ns
+        gone_since: int | None = None
+        spin_ns = 200_000
+        while not self.stop.is_set():
+            with self._lock:
+                now = time.monotonic_ns()
+                for d in DIRECTIONS:
+                    due = self.pair.pop_due(d, now)
+                    if due:
+                        self._forward(d, due)
+                self.tick = (now - t0) // dt_ns
+                nxt = self.pair.next_due_ns()
+                wait_ns = 10_000_000 if nxt is None else nxt - now - spin_ns
+                if wait_ns > 0:
+                    self._timer_target = never if nxt is None else nxt
+                    self._wake.wait(timeout=min(wait_ns, 10_000_000) * 1e-9)
+                    self._timer_target = 0
+                    nxt = None  # woken early or close to the due time: look again
+            if nxt is not None:
+                while time.monotonic_ns() < nxt:
+                    time.sleep(0)
+            if all(not watch.alive(k) for k in sites):
+                gone_since = gone_since or time.monotonic_ns()
+                if time.monotonic_ns() - gone_since > self.opts.linger_s * 1e9:
+                    break
+            else:
+                gone_since = None
+
     relay.Relay._on_realtime = _on_realtime  # type: ignore[method-assign]
+    relay.Relay._run_realtime = _run_realtime  # type: ignore[method-assign]
     return relay.relay_main(list(argv))
 
 

@@ -6,7 +6,7 @@
 What runs (every process its own, on loopback, all started here and ended in `finally`):
 - zenoh: the REAL relay (`python -m netem --clock realtime -l tcp/127.0.0.1:PORT --session
   bench`, router), a sender that declares `alive/master` and publishes real `master_state`
-  payloads on `m2s/tx` (publisher with CongestionControl.BLOCK, as the sites), and a
+  payloads on `m2s/tx` (publisher with CongestionControl.DROP, as the realtime sites), and a
   receiver that declares `alive/slave` and subscribes `m2s/rx` (a callback, as the sites);
   both are Zenoh clients of the relay, with the low-latency transport (the default);
 - udp: the same sender and receiver code over raw UDP sockets, through a Python UDP relay

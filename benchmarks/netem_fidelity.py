@@ -76,6 +76,13 @@ def build_parser() -> argparse.ArgumentParser:
         default="all",
         help="'all', 'delay', 'loss', or ';'-separated netem specs (a floor case always runs)",
     )
+    p.add_argument(
+        "--relay",
+        choices=("real", "patched"),
+        default="real",
+        help="real: python -m netem (default); patched: the same relay with the timer-loop "
+        "changes recommended in docs/BENCHMARKS.md (benchmarks/_common.py _patched_relay)",
+    )
     p.add_argument("--json", metavar="FILE", help="also write every figure as JSON here")
     return p
 
@@ -126,7 +133,10 @@ def run_case(spec_text: str, args: argparse.Namespace, phase: int) -> dict[str, 
     # the model says how many will arrive: the receiver need not wait out the drain time
     expected = int(np.count_nonzero(model_delays_ns(spec, args.seed, n) >= 0))
     with Children() as children:
-        stack = ZenohStack(children, spec_text or "floor", m2s=spec_text, seed=args.seed)
+        topology = "relay" if args.relay == "real" else "patched"
+        stack = ZenohStack(
+            children, spec_text or "floor", topology=topology, m2s=spec_text, seed=args.seed
+        )
         rec = stack.run_phase(phase, f"period:{PERIOD_NS}", n, expected=expected, drain_s=drain_s)
     return rec
 
@@ -164,7 +174,10 @@ def main(argv: list[str] | None = None) -> int:
     floor_p50 = float(np.median(floor_ms))
     out: dict[str, object] = {"floor_us": fs, "delay": {}, "loss": {}}
     print()
-    print(f"seed {args.seed}, {args.samples} messages per case after {args.warmup} warm-up, 1 kHz")
+    print(
+        f"{args.relay} relay, seed {args.seed}, {args.samples} messages per case after "
+        f"{args.warmup} warm-up, 1 kHz"
+    )
     print(
         f"floor (zero impairment, same run): one-way p50 {fs['p50']:.0f} µs, p99 "
         f"{fs['p99']:.0f} µs, max {fs['max']:.0f} µs; subtracted: p50"

@@ -34,6 +34,7 @@ import contextlib
 import gc
 import json
 import os
+import re
 import shutil
 import sys
 import tempfile
@@ -71,10 +72,11 @@ LOOP_VARIANTS = (
     "site",
     "site+gc.disable",
     "site+gc.freeze",
-    "site+numpy.ma",
-    "site+numpy.ma+flush100",
+    "site+flush1000",
+    "site+flush1000+numpy.ma",
 )
-LOOP_MODIFIERS = ("zenoh", "flush", "flush100", "gc.disable", "gc.freeze", "numpy.ma")
+# flush: every SiteOptions.flush_every ticks, as the site; flushN: every N ticks instead
+LOOP_MODIFIERS = ("zenoh", "flush", "flushN", "gc.disable", "gc.freeze", "numpy.ma")
 
 
 def loop_modifiers(variant: str) -> set[str]:
@@ -82,11 +84,11 @@ def loop_modifiers(variant: str) -> set[str]:
     base, *mods = variant.split("+")
     if base not in ("core", "site"):
         raise SystemExit(f"loop variant {variant!r} must start with core or site")
-    bad = set(mods) - set(LOOP_MODIFIERS)
+    bad = {m for m in mods if m not in LOOP_MODIFIERS and not re.fullmatch(r"flush\d+", m)}
     if bad:
         raise SystemExit(f"loop variant {variant!r}: unknown {sorted(bad)}; use {LOOP_MODIFIERS}")
     out = set(mods) | ({"zenoh", "flush"} if base == "site" else set())
-    if "flush100" in out:
+    if any(re.fullmatch(r"flush\d+", m) for m in out):
         out.add("flush")
     return out
 
@@ -141,6 +143,67 @@ if _dir and _role:
         timed.__wrapped__ = func
         setattr(cls, name, timed)
 
+    if os.environ.get("BENCH_PATCH_BUNDLE"):
+        # prototype (lockstep): the relay sends each site ONE message per tick, its grant
+        # with the states it delivers inside, instead of the states on .../rx and then the
+        # grant; the sites apply the states, then advance, as before (same order, same time)
+        import msgpack as _mp
+        if _role == "netem":
+            import netem.relay as _r
+
+            def _arrival(self, direction, payload, attachment):
+                if self._done.is_set():
+                    return
+                k = self.tick
+                now = k * self.cfg.run.dt_ns
+                self.pair.push(direction, payload, attachment, now)
+                try:
+                    msg = _r.decode(payload, _r._RECORD[direction])
+                except _r.ProtocolError:
+                    self.foreign[direction] += 1
+                    return
+                if msg.seq != k:
+                    self._fail(f"netem: {direction} sent tick {msg.seq} during tick {k}")
+                    return
+                self._have[direction] = True
+                if not all(self._have.values()):
+                    return
+                states = {}
+                for d in _r.DIRECTIONS:
+                    due = self.pair.pop_due(d, now)
+                    self.forwarded[d] += len(due)
+                    self._delivered[_r._RECEIVER[d]] += len(due)
+                    states[_r._RECEIVER[d]] = [[p, a] for p, a in due]
+                self._have = {d: False for d in _r.DIRECTIONS}
+                self._last_progress = time.monotonic()
+                self.tick = k + 1
+                for role, pub in self._grants.items():
+                    pub.put(_mp.packb({"tick": k, "delivered": self._delivered[role],
+                                       "states": states[role]}, use_bin_type=True))
+                if self.tick >= self.cfg.run.n_ticks:
+                    self._done.set()
+
+            _r.Relay._lockstep_arrival = _arrival
+        else:
+            import common.site as _s
+
+            def _on_grant(self, payload):
+                with self.lock:
+                    if self.done.is_set():
+                        return
+                    g = _mp.unpackb(payload, raw=False)
+                    if g["tick"] != self.core.k:
+                        self._fail(f"grant of tick {g['tick']} in tick {self.core.k}")
+                        return
+                    now = self.core.k * self.dt_ns
+                    for p, a in g["states"]:
+                        self.core.receive(p, now, a)
+                        self.site.received += 1
+                    self.granted = g["delivered"]
+                    self._advance()
+
+            _s._Lockstep.on_grant = _on_grant
+
     if _role in ("master", "slave"):
         import common.site as _site
         _wrap(_site.Site, "_flush_trace", "flush")
@@ -188,6 +251,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=",".join(LOOP_VARIANTS),
         help="comma list of loop variants (default: %(default)s)",
     )
+    p.add_argument(
+        "--lockstep-repeats",
+        type=int,
+        default=1,
+        help="lockstep: pairs of (plain, prototype) runs, alternated (default: %(default)s)",
+    )
     p.add_argument("--keep", metavar="DIR", help="keep the runs' outputs in DIR")
     p.add_argument("--json", metavar="FILE", help="also write every figure as JSON here")
     # internal: the stand-alone loop and its Zenoh peer
@@ -210,10 +279,9 @@ def load_timing(path: Path) -> dict[str, np.ndarray]:
 def stall_runs(timing: dict[str, np.ndarray], stall_ms: float = STALL_MS) -> list[dict[str, Any]]:
     """Runs of ticks that woke more than stall_ms late (as TickTiming.summary). For each, the
     window in which the loop fell behind: from the start of the last tick that woke on time
-    (< 1 ms late) to the start of the next one, so that it holds that tick's work, what ran
-    after it (flush, status) and the sleep."""
-    start, end, deadline = timing["start_ns"], timing["end_ns"], timing["deadline_ns"]
-    period = int(np.median(np.diff(deadline))) if deadline.size > 1 else 1_000_000
+    (< 1 ms late) to the start of the run's first tick, so that it holds those ticks' work,
+    what ran after them (flush, status) and the sleeps."""
+    start, deadline = timing["start_ns"], timing["deadline_ns"]
     late = start - deadline
     idx = np.flatnonzero(late > stall_ms * 1e6)
     if idx.size == 0:
@@ -226,16 +294,15 @@ def stall_runs(timing: dict[str, np.ndarray], stall_ms: float = STALL_MS) -> lis
         while j > 0 and late[j - 1] > 1e6:
             j -= 1
         lo = int(start[j - 1]) if j > 0 else int(deadline[0])
-        hi = int(start[j])
+        hi = int(start[k])
         out.append(
             {
                 "tick": k,
                 "late_ms": float(late[r].max() / 1e6),
                 "ticks": int(r.size),
                 "window": (lo, hi),
-                # how much longer than one period the window was
-                "excess_ms": (hi - lo - period) / 1e6,
-                "prev_work_ms": float((end[j - 1] - start[j - 1]) / 1e6) if j > 0 else 0.0,
+                # how far the loop fell behind over the window
+                "excess_ms": float((late[k] - (late[j - 1] if j > 0 else 0)) / 1e6),
             }
         )
     return out
@@ -256,13 +323,17 @@ class SchedSampler:
         "netem": "netem",
     }
 
-    def __init__(self, parent_pid: int, period_s: float = 0.005) -> None:
+    def __init__(
+        self, parent_pid: int | None, period_s: float = 0.005, pids: dict[str, int] | None = None
+    ) -> None:
         self.parent = parent_pid
         self.period_s = period_s
-        self.pids: dict[str, int] = {}
+        self.pids: dict[str, int] = dict(pids or {})
         self.tids: dict[str, list[int]] = {}
         # per role: time, main run, main wait, others' run, others' wait [ns]
-        self.series: dict[str, tuple[array[int], ...]] = {}
+        self.series: dict[str, tuple[array[int], ...]] = {
+            role: tuple(array("q") for _ in range(5)) for role in self.pids
+        }
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
 
@@ -290,7 +361,7 @@ class SchedSampler:
     def _run(self) -> None:
         n = 0
         while not self._stop.is_set():
-            if len(self.pids) < 3 and n % 20 == 0:
+            if self.parent is not None and len(self.pids) < 3 and n % 20 == 0:
                 self._discover()
             if n % 20 == 0:
                 self._refresh_tids()
@@ -357,9 +428,18 @@ class CliRun:
     output: str
 
 
-def run_cli(out: Path, clock: str, duration: float, instrument: Path | None, calls: bool) -> CliRun:
+def run_cli(
+    out: Path,
+    clock: str,
+    duration: float,
+    instrument: Path | None,
+    calls: bool,
+    bundle: bool = False,
+) -> CliRun:
     """One `python -m common.cli run` (its own session, ended in `finally`), optionally with
-    the instrumentation on its PYTHONPATH; realtime runs are sampled with SchedSampler."""
+    the instrumentation on its PYTHONPATH (`calls`: time the lockstep calls too; `bundle`:
+    the one-message-per-site lockstep prototype); realtime runs are sampled with
+    SchedSampler."""
     env = {}
     if instrument is not None:
         instrument.mkdir(parents=True, exist_ok=True)
@@ -372,6 +452,8 @@ def run_cli(out: Path, clock: str, duration: float, instrument: Path | None, cal
         env["BENCH_INSTRUMENT_DIR"] = str(instrument)
         if calls:
             env["BENCH_INSTRUMENT_CALLS"] = "1"
+        if bundle:
+            env["BENCH_PATCH_BUNDLE"] = "1"
     cmd = [sys.executable, "-m", "common.cli", "run", "--clock", clock]
     cmd += ["--duration", str(duration), "--quiet", "--no-figures", "--out", str(out)]
     cmd += ["--session", f"timing{os.getpid()}"]
@@ -433,11 +515,13 @@ def part_realtime(args: argparse.Namespace, work: Path, out: dict[str, Any]) -> 
         )
     print()
     print(
-        f"stalls (ticks woken > {STALL_MS:g} ms late); in the window where the loop fell behind "
-        "(start of the last on-time tick to the next start; excess = window - 1 ms): flush and "
-        "GC time; over the schedstat samples spanning it (span, every 5 ms): the main thread's "
-        "time running and waiting for a CPU, the same summed over the process's other threads "
-        "(Zenoh's) [ms]; other = the other site stalled then too"
+        f"stalls (runs of ticks woken > {STALL_MS:g} ms late). Window: from the start of the "
+        "last tick that woke on time to the start of the stall's first tick; excess = how far "
+        "the loop fell behind over it [ms]; flush and GC time in it [ms]; over the schedstat "
+        "samples (every 5 ms) spanning it (span): the main thread's time on a CPU (ran) and "
+        "runnable but waiting for one (runq), and the same summed over the process's other "
+        "threads (Zenoh's: thr ran, thr rq) [ms]; other = the other site stalled within 2 ms; "
+        "CPU% = machine busy then"
     )
     print(
         f"{'site':<7}{'tick':>6}{'late ms':>8}{'excess':>7}{'flush':>7}{'GC (gen:ms)':>16}"
@@ -464,9 +548,9 @@ def part_realtime(args: argparse.Namespace, work: Path, out: dict[str, Any]) -> 
             flush_ms = float(fd[f_i].sum() / 1e6) if f_i.size else 0.0
             gc_ms = float(gd[g_i].sum() / 1e6) if g_i.size else 0.0
             gc_txt = ",".join(f"{gg[i]}:{gd[i] / 1e6:.1f}" for i in g_i if gd[i] > 2e5) or "-"
-            nan = float("nan")
-            sc = sched.over(role, lo, hi) or dict.fromkeys(
-                ("span", "ran", "runq", "others_ran", "others_runq"), nan
+            ms = sched.over(role, lo, hi)
+            sc = ms or dict.fromkeys(
+                ("span", "ran", "runq", "others_ran", "others_runq"), float("nan")
             )
             ran, runq = sc["ran"], sc["runq"]
             o_lo, o_hi = lo - 2_000_000, hi + 2_000_000
@@ -475,30 +559,9 @@ def part_realtime(args: argparse.Namespace, work: Path, out: dict[str, Any]) -> 
             )
             m = (cpu_series["t_ns"] >= lo) & (cpu_series["t_ns"] <= hi + 100_000_000)
             busy = float(cpu_series["busy_pct"][m][:2].mean()) if m.any() else float("nan")
-            tags = []
-            if flush_ms > 0.3 * gap_ms:
-                tags.append("flush")
-            if gc_ms > 0.3 * gap_ms:
-                tags.append("gc")
-            if runq > 0.3 * gap_ms:
-                tags.append("preempted")
-            if not tags:
-                # the main thread neither ran nor waited for a CPU: it was blocked (on the
-                # GIL held by another thread, or in a call)
-                if ran + runq < 0.5 * gap_ms:
-                    if sc["others_runq"] > 0.3 * gap_ms:
-                        tags.append("blocked (other threads preempted)")
-                    elif sc["others_ran"] > 0.3 * gap_ms:
-                        tags.append("blocked (other threads ran)")
-                    else:
-                        tags.append("blocked")
-                elif ran > 0.5 * gap_ms:
-                    tags.append("busy main thread")
-                else:
-                    tags.append("unexplained")
+            cause = classify(gap_ms, flush_ms, gc_ms, None if ms is None else sc)
             if other_stalled:
-                tags.append("other site too")
-            cause = "+".join(tags)
+                cause += "+other site too"
             causes[role][cause] = causes[role].get(cause, 0) + 1
             rows.append(
                 {
@@ -570,7 +633,12 @@ def loop_worker(args: argparse.Namespace) -> int:
     variant = args.loop_worker
     mods = loop_modifiers(variant)
     zenoh_on, flush_on = "zenoh" in mods, "flush" in mods
-    flush_every = 100 if "flush100" in mods else 1000
+    from common.site import SiteOptions
+
+    flush_every = SiteOptions.__dataclass_fields__["flush_every"].default
+    for m in mods:
+        if m.startswith("flush") and m[5:].isdigit():
+            flush_every = int(m[5:])
     if "numpy.ma" in mods:
         # what pyarrow's first pa.table() from numpy arrays imports lazily (the first flush)
         import numpy.ma  # noqa: F401
@@ -590,7 +658,7 @@ def loop_worker(args: argparse.Namespace) -> int:
         keys = Keys("loop")
         session = open_session(ZenohOptions(mode="peer", listen=(args.endpoint,)))
         pub = session.declare_publisher(
-            keys.m2s_tx, congestion_control=zenoh.CongestionControl.BLOCK
+            keys.m2s_tx, congestion_control=zenoh.CongestionControl.DROP
         )
         status_pub = session.declare_publisher(keys.status("master"))
         session.declare_subscriber(keys.s2m_tx, lambda s: inbox.put(s.payload.to_bytes()))
@@ -675,6 +743,8 @@ def loop_worker(args: argparse.Namespace) -> int:
             {
                 "tick": s["tick"],
                 "late_ms": s["late_ms"],
+                "excess_ms": s["excess_ms"],
+                "window": s["window"],
                 "gc_ms": float(gd[gi].sum() / 1e6),
                 "flush_ms": float(fd[fi].sum() / 1e6),
             }
@@ -717,7 +787,7 @@ def peer_worker(args: argparse.Namespace) -> int:
     received = [0]
     with open_session(ZenohOptions(mode="peer", connect=(args.endpoint,))) as session:
         pub = session.declare_publisher(
-            keys.s2m_tx, congestion_control=zenoh.CongestionControl.BLOCK
+            keys.s2m_tx, congestion_control=zenoh.CongestionControl.DROP
         )
 
         def on_sample(_s: zenoh.Sample) -> None:
@@ -755,20 +825,47 @@ def peer_worker(args: argparse.Namespace) -> int:
     return 0
 
 
+def classify(
+    excess_ms: float, flush_ms: float, gc_ms: float, sched: dict[str, float] | None
+) -> str:
+    """What made the loop fall behind by excess_ms: flush, gc, preempted (its main thread
+    waited for a CPU), blocked (it neither ran nor waited: the GIL was held by another
+    thread, or a call blocked), busy (the main thread ran, neither flush nor GC)."""
+    tags = []
+    if flush_ms > 0.3 * excess_ms:
+        tags.append("flush")
+    if gc_ms > 0.3 * excess_ms:
+        tags.append("gc")
+    if sched is not None and sched["runq"] > 0.3 * excess_ms:
+        tags.append("preempted")
+    if not tags and sched is not None:
+        if sched["ran"] + sched["runq"] < 0.5 * excess_ms:
+            if sched["others_runq"] > 0.3 * excess_ms:
+                tags.append("blocked (other threads preempted)")
+            elif sched["others_ran"] > 0.3 * excess_ms:
+                tags.append("blocked (other threads ran)")
+            else:
+                tags.append("blocked")
+        elif sched["ran"] > 0.5 * excess_ms:
+            tags.append("busy main thread")
+    return "+".join(tags) or "unexplained"
+
+
 def part_loops(args: argparse.Namespace, out: dict[str, Any]) -> None:
     variants = [v.strip() for v in args.loop_variants.split(",") if v.strip()]
-    print(f"== stand-alone 1 kHz loops of the master's realtime tick, {args.loop_seconds:g} s each")
     print(
-        f"{'variant':<17}{'miss %':>7}{'jitter p99 µs':>14}{'late max ms':>12}"
-        f"{'work p50/p99 µs':>17}"
-        f"{'stalls':>7}  {'GC gen0/1/2: count, max ms':<34}{'flush first/median ms':>22}"
-        "  stalls (tick: late ms [gc ms, flush ms])"
+        f"== stand-alone 1 kHz loops of the master's realtime tick, {args.loop_seconds:g} s each "
+        "(one process per variant, one after the other)"
+    )
+    print(
+        f"{'variant':<24}{'miss %':>7}{'jit p99':>8}{'late max':>9}{'work p50/p99':>13}"
+        f"{'stalls':>7}{'GC passes (max ms)':>24}{'flush 1st/med ms':>17}{'others %':>9}"
     )
     res = {}
     me = str(Path(__file__).resolve())
     for v in variants:
         base = [sys.executable, me, "--loop-worker", v, "--loop-seconds", str(args.loop_seconds)]
-        with Children() as children:
+        with Children() as children, CpuSampler(children) as cpu:
             if "zenoh" in loop_modifiers(v):
                 ep = f"tcp/127.0.0.1:{free_tcp_port()}"
                 loop = children.start(v, [*base, "--endpoint", ep])
@@ -779,26 +876,39 @@ def part_loops(args: argparse.Namespace, out: dict[str, Any]) -> None:
                 peer.wait_line(BENCH_READY, 30)
             else:
                 loop = children.start(v, base)
-            line = loop.wait_line("loop-result ", args.loop_seconds * 3 + 60)
+            with SchedSampler(None, pids={"loop": loop.popen.pid}) as sched:
+                line = loop.wait_line("loop-result ", args.loop_seconds * 3 + 60)
         r = json.loads(line.split(" ", 1)[1])
+        for x in r["stalls"]:
+            sc = sched.over("loop", *x["window"])
+            x["sched_ms"] = sc
+            x["cause"] = classify(x["excess_ms"], x["flush_ms"], x["gc_ms"], sc)
+        r["cpu"] = cpu.report()
+        others = re.search(r"other jobs (\d+) %", r["cpu"])
         res[v] = r
-        s = r["summary"]
-        gtxt = " ".join(
-            f"{r['gc'].get(g, {'count': 0})['count']},{r['gc'].get(g, {'max_ms': 0})['max_ms']:.1f}"
+        sm = r["summary"]
+        gc_txt = " ".join(
+            f"{r['gc'][g]['count']}({r['gc'][g]['max_ms']:.1f})" if g in r["gc"] else "0"
             for g in ("0", "1", "2")
         )
         f = r["flush_ms"]
         ftxt = f"{f[0]:.1f}/{np.median(f[1:] or f):.1f}" if f else "-"
-        st = " ".join(
-            f"{x['tick']}:{x['late_ms']:.1f}[{x['gc_ms']:.1f},{x['flush_ms']:.1f}]"
-            for x in r["stalls"][:6]
-        )
         print(
-            f"{v:<17}{100 * s['deadline_miss_rate']:>7.3f}{s['period_jitter_us']['p99']:>14.0f}"
-            f"{s['wake_lateness_us']['max'] / 1e3:>12.1f}"
-            f"{s['work_us']['p50']:>9.0f}{s['work_us']['p99']:>8.0f}{s['stall_count']:>7}  "
-            f"{gtxt:<34}{ftxt:>22}  {st}"
+            f"{v:<24}{100 * sm['deadline_miss_rate']:>7.3f}{sm['period_jitter_us']['p99']:>8.0f}"
+            f"{sm['wake_lateness_us']['max'] / 1e3:>9.1f}"
+            f"{sm['work_us']['p50']:>7.0f}/{sm['work_us']['p99']:<5.0f}{sm['stall_count']:>7}"
+            f"{gc_txt:>24}{ftxt:>17}{others.group(1) if others else '?':>9}"
         )
+        if r["stalls"]:
+            print(
+                "    stalls: "
+                + "; ".join(f"{x['tick']}: {x['late_ms']:.1f} ms {x['cause']}" for x in r["stalls"])
+            )
+    print(
+        "  miss % = deadline-miss rate; jit p99 = period jitter p99 [µs]; late max [ms]; work "
+        "[µs]; GC passes per generation 0/1/2; others % = CPU other jobs used meanwhile (of "
+        "one core)"
+    )
     out["loops"] = res
 
 
@@ -845,31 +955,56 @@ def critical_path(inst: dict[str, dict[str, Any]], n_ticks: int) -> dict[str, di
     }
 
 
+def traces_equal(a: Path, b: Path) -> bool:
+    """Whether two runs' merged traces (traces.parquet) are identical."""
+    import pyarrow.parquet as pq
+
+    return bool(pq.read_table(a / "traces.parquet").equals(pq.read_table(b / "traces.parquet")))
+
+
 def part_lockstep(args: argparse.Namespace, work: Path, out: dict[str, Any]) -> None:
     print(f"== lockstep: python -m common.cli run --clock lockstep --duration {args.duration:g}")
-    res: dict[str, Any] = {}
-    with CpuSampler() as cpu:
-        wall = run_cli(work / "lockstep", "lockstep", args.duration, None, calls=False).wall_s
-    m = json.loads((work / "lockstep" / "metrics.json").read_text())["timing"]
-    site_wall = {r: m["sites"][r]["wall_s"] for r in ("master", "slave")}
+    res: dict[str, Any] = {"plain": [], "bundled": []}
+    # plain and the one-message-per-site prototype, alternated, each in the same conditions
+    for i in range(args.lockstep_repeats):
+        for kind in ("plain", "bundled"):
+            folder = work / f"lockstep-{kind}-{i}"
+            instr = work / f"lockstep-{kind}-{i}-instr" if kind == "bundled" else None
+            with CpuSampler() as cpu:
+                run = run_cli(
+                    folder, "lockstep", args.duration, instr, calls=False, bundle=kind == "bundled"
+                )
+            m = json.loads((folder / "metrics.json").read_text())["timing"]
+            entry = {
+                "command_wall_s": run.wall_s,
+                "launcher_wall_s": m["wall_s"],
+                "real_time_factor": m["real_time_factor"],
+                "site_wall_s": {r: m["sites"][r]["wall_s"] for r in ("master", "slave")},
+                "cpu": cpu.report(),
+            }
+            if kind == "bundled":
+                entry["traces_equal_plain"] = traces_equal(work / f"lockstep-plain-{i}", folder)
+            res[kind].append(entry)
+            what = "plain" if kind == "plain" else "prototype: grant + states in one message"
+            extra = (
+                f"; traces identical to plain: {entry['traces_equal_plain']}"
+                if kind == "bundled"
+                else ""
+            )
+            print(
+                f"{what}: command wall {run.wall_s:.2f} s, launcher wall {m['wall_s']:.2f} s, "
+                f"real-time factor {m['real_time_factor']:.2f}x{extra}"
+            )
+            print(f"  {cpu.report()}")
+    rtf = [e["real_time_factor"] for e in res["plain"]]
     print(
-        f"plain: command wall {wall:.2f} s, launcher wall {m['wall_s']:.2f} s, real-time factor "
-        f"{m['real_time_factor']:.2f}x (target >= {TARGET_RTF:g}x: "
-        f"{'met' if m['real_time_factor'] >= TARGET_RTF else 'NOT met'}); site wall (session "
-        f"open to end) master {site_wall['master']:.2f} s, slave {site_wall['slave']:.2f} s"
+        f"real-time factor (plain): {', '.join(f'{x:.2f}' for x in rtf)} "
+        f"(target >= {TARGET_RTF:g}x: {'met' if min(rtf) >= TARGET_RTF else 'NOT met'})"
     )
-    print(f"  {cpu.report()}")
-    res["plain"] = {
-        "command_wall_s": wall,
-        "launcher_wall_s": m["wall_s"],
-        "real_time_factor": m["real_time_factor"],
-        "site_wall_s": site_wall,
-        "cpu": cpu.report(),
-    }
     instr = work / "lockstep-instr"
-    run2 = run_cli(work / "lockstep2", "lockstep", args.duration, instr, calls=True)
+    run2 = run_cli(work / "lockstep-calls", "lockstep", args.duration, instr, calls=True)
     wall2 = run2.wall_s
-    m2 = json.loads((work / "lockstep2" / "metrics.json").read_text())["timing"]
+    m2 = json.loads((work / "lockstep-calls" / "metrics.json").read_text())["timing"]
     inst = read_instrumentation(instr)
     print(
         f"instrumented: command wall {wall2:.2f} s, real-time factor {m2['real_time_factor']:.2f}x"

@@ -315,12 +315,16 @@ class SafetyConfig:
     resume_after_s: float = 0.05
     # fraction of the force limit below which the slave may resume
     resume_force_fraction: float = 0.7
+    # the arm must have settled in its hold before it resumes [m/s]
+    resume_speed_mps: float = 0.05
     # time over which a hold takes over from the impedance law [s]
     hold_blend_s: float = 0.005
     # time over which the hold stops compensating the patient's force [s]
     hold_ramp_s: float = 0.2
-    # time over which the reference glides back onto the master's trajectory [s]
+    # shortest time over which the reference glides back onto the master's trajectory [s]
     resume_ramp_s: float = 0.5
+    # peak speed of that glide: longer distances take longer [m/s]
+    resume_glide_speed_mps: float = 0.5
     # stiffness and damping of the compliant hold [N/m, N·s/m]
     hold_stiffness_N_per_m: float = 10.0
     hold_damping_Ns_per_m: float = 20.0
@@ -337,6 +341,7 @@ class SafetyConfig:
             "hold_blend_s",
             "hold_ramp_s",
             "resume_ramp_s",
+            "resume_glide_speed_mps",
             "max_sample_age_s",
         ):
             _positive("safety", name, getattr(self, name))
@@ -346,6 +351,7 @@ class SafetyConfig:
             "hold_stiffness_N_per_m",
             "hold_damping_Ns_per_m",
             "force_lookahead_s",
+            "resume_speed_mps",
         ):
             _non_negative("safety", name, getattr(self, name))
         for name in ("force_hold_fraction", "resume_force_fraction"):

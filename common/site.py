@@ -65,8 +65,9 @@ class SiteOptions:
     start_lead_s: float = 0.2
     # status publication period [ticks]
     status_every: int = 100
-    # trace flush period [ticks] (a killed site loses at most this many rows)
-    flush_every: int = 1000
+    # trace flush period [ticks] (a killed site loses at most this many rows); small
+    # batches keep each flush (~0.3 ms) well inside one 1 ms tick
+    flush_every: int = 250
 
 
 @dataclass

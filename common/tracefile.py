@@ -29,6 +29,9 @@ class TraceFile:
         self._sink = pa.OSFile(str(stem.with_suffix(".arrows")), "wb")
         self._writer = ipc.new_stream(self._sink, self._schema)
         self._batches: list[pa.RecordBatch] = []
+        # the first conversion costs ~10 ms (lazy initialisation inside pyarrow): pay it
+        # here, before the clock starts, not as a stall in the middle of a 1 kHz loop
+        rows_to_table([tuple(0.0 for _ in self.columns)], self.columns).to_batches()
 
     def write(self, rows: Sequence[tuple[float, ...]]) -> None:
         """Append rows and flush them to disk."""

@@ -59,7 +59,6 @@ class SlaveCore:
         self._U_last = (0.0, 0.0)
         self._x_hold = (x, y)
         self._x_resume: tuple[float, float] | None = None
-        self._alpha_resume = 0.0
         # wave coupling: the slave integrates the velocity the waves command
         bil = cfg.bilateral
         self._wave = bil.mode == "wave"
@@ -173,14 +172,16 @@ class SlaveCore:
                 self._x_hold = (x, y)
             w, alpha = sup.hold_weights(t)
             Ux, Uy = self._hold_command(x, y, dx, dy, fx, fy, w, alpha)
-            self._alpha_resume = alpha
             (xm_x, xm_y), (dxm_x, dxm_y), s_x, s_y = self._x_hold, (0.0, 0.0), 0.0, 0.0
             cmd = (xm_x, xm_y, 0.0, 0.0)
         else:
             if before == HOLD:
-                # back from a hold: the reference glides from the hold pose, with δ = 0
-                imp.reset_deviation()
-                self._x_resume = self._x_hold
+                # back from a hold: δ at rest under today's force and the reference gliding
+                # from where that puts the arm, so x̃ = 0, v = 0 and the law's command starts
+                # at -f_e, where the hold's equilibrium left it: nothing jumps
+                ddx, ddy = imp.settle_deviation(fx, fy)
+                self._x_resume = (x - ddx, y - ddy)
+                sup.start_glide(math.hypot(xM - self._x_resume[0], yM - self._x_resume[1]))
             ramp = sup.resume_blend(t) if self._x_resume is not None else None
             if ramp is not None:
                 b, db, ddb = ramp
@@ -191,16 +192,9 @@ class SlaveCore:
                 dxM, dyM = b * dxM + db * ox, b * dyM + db * oy
             else:
                 self._x_resume = None
-            adapt = ramp is None
             cmd = (xM, yM, dxM, dyM)
-            Ux, xm_x, dxm_x, _, _, s_x = imp.axis(0, xM, dxM, ddxM, x, dx, fx, dt, adapt)
-            Uy, xm_y, dxm_y, _, _, s_y = imp.axis(1, yM, dyM, ddyM, y, dy, fy, dt, adapt)
-            if ramp is not None:
-                K, B, a = self._K_hold, self._B_hold, self._alpha_resume
-                rx, ry = self._x_resume
-                hx = -K * (x - rx) - B * dx - a * fx
-                hy = -K * (y - ry) - B * dy - a * fy
-                Ux, Uy = hx + b * (Ux - hx), hy + b * (Uy - hy)
+            Ux, xm_x, dxm_x, _, _, s_x = imp.axis(0, xM, dxM, ddxM, x, dx, fx, dt)
+            Uy, xm_y, dxm_y, _, _, s_y = imp.axis(1, yM, dyM, ddyM, y, dy, fy, dt)
             self._U_last = (Ux, Uy)
         self.safety = safety
         V = lyapunov(self.H_true, (Hx, Hy), (s_x, s_y), self._gamma_H)

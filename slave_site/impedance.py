@@ -11,6 +11,7 @@ V = ½ H s² + (Ĥ - H)² / (2 γ_H) gives V̇ = -λ H s² ≤ 0 per axis.
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 from common.config import SlaveConfig
@@ -18,27 +19,34 @@ from common.config import SlaveConfig
 
 def zoh_matrices(
     lambda1: float, lambda2: float, dt: float
-) -> tuple[tuple[float, ...], tuple[float, float]]:
+) -> tuple[tuple[float, float, float, float], tuple[float, float]]:
     """Exact zero-order-hold discretisation of δ̈ = -λ1 δ̇ - λ2 δ + u over dt.
 
-    Returns Φ = exp(A dt) as (φ11, φ12, φ21, φ22) and Γ = ∫₀^dt exp(A s) ds · [0, 1]ᵀ,
-    from the Taylor series of the exponential (‖A dt‖ is far below 1 at 1 kHz, so 30 terms
-    are exact to round-off).
+    Returns Φ = exp(A dt) as (φ11, φ12, φ21, φ22) and Γ = ∫₀^dt exp(A s) ds · [0, 1]ᵀ.
+    Scaling and squaring: the Taylor series over dt / 2^n with ‖A dt / 2^n‖ below 1/2, then
+    Φ(2h) = Φ(h)², Γ(2h) = Γ(h) + Φ(h) Γ(h); exact to round-off for stiff systems too.
     """
     a = ((0.0, 1.0), (-lambda2, -lambda1))
+    norm = max(1.0, lambda2, lambda1) * dt
+    n = max(0, math.ceil(math.log2(norm / 0.5))) if norm > 0.5 else 0
+    h = dt / 2**n
     phi = [[1.0, 0.0], [0.0, 1.0]]
-    gam = [[dt, 0.0], [0.0, dt]]  # Σ A^k dt^(k+1) / (k+1)!
-    term = [[1.0, 0.0], [0.0, 1.0]]  # A^k dt^k / k!
+    gam = [[h, 0.0], [0.0, h]]  # Σ A^k h^(k+1) / (k+1)!
+    term = [[1.0, 0.0], [0.0, 1.0]]  # A^k h^k / k!
     for k in range(1, 30):
         term = [
-            [(term[i][0] * a[0][j] + term[i][1] * a[1][j]) * dt / k for j in range(2)]
+            [(term[i][0] * a[0][j] + term[i][1] * a[1][j]) * h / k for j in range(2)]
             for i in range(2)
         ]
         for i in range(2):
             for j in range(2):
                 phi[i][j] += term[i][j]
-                gam[i][j] += term[i][j] * dt / (k + 1)
-    return (phi[0][0], phi[0][1], phi[1][0], phi[1][1]), (gam[0][1], gam[1][1])
+                gam[i][j] += term[i][j] * h / (k + 1)
+    g = [gam[0][1], gam[1][1]]
+    for _ in range(n):
+        g = [g[0] + phi[0][0] * g[0] + phi[0][1] * g[1], g[1] + phi[1][0] * g[0] + phi[1][1] * g[1]]
+        phi = [[sum(phi[i][m] * phi[m][j] for m in range(2)) for j in range(2)] for i in range(2)]
+    return (phi[0][0], phi[0][1], phi[1][0], phi[1][1]), (g[0], g[1])
 
 
 class AxisOutput(NamedTuple):
@@ -123,10 +131,12 @@ class AdaptiveImpedance:
         self.ddelta[i] = p21 * d + p22 * dd + g2 * u_ref
         return AxisOutput(U, x_m, dx_m, ddx_m, v, s)
 
-    def reset_deviation(self) -> None:
-        """δ = δ̇ = 0: the reference restarts on the master's trajectory (after a hold)."""
-        self.delta = [0.0, 0.0]
+    def settle_deviation(self, fx: float, fy: float) -> tuple[float, float]:
+        """Put δ at rest under the force now measured (δ = k_f f_e / λ2, δ̇ = 0), so the
+        reference model restarts without a kick (after a hold); returns δ."""
+        self.delta = [self._k_f * fx / self._lambda2, self._k_f * fy / self._lambda2]
         self.ddelta = [0.0, 0.0]
+        return self.delta[0], self.delta[1]
 
 
 def lyapunov(

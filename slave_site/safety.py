@@ -58,6 +58,7 @@ class Supervisor:
         "_cfg",
         "_dt",
         "_f_prev",
+        "_glide_s",
         "_good_s",
         "_stop_requested",
         "_yield_now",
@@ -79,6 +80,7 @@ class Supervisor:
         self._good_s = 0.0
         self._stop_requested = False
         self._f_prev: float | None = None
+        self._glide_s = cfg.resume_ramp_s
         # a force hold yields at once instead of ramping the force compensation out
         self._yield_now = False
 
@@ -159,7 +161,7 @@ class Supervisor:
             calm = (
                 gap_s <= cfg.degraded_gap_s
                 and math.hypot(fx, fy) < cfg.resume_force_fraction * cfg.force_limit_N
-                and math.hypot(dx, dy) < 0.5 * cfg.speed_limit_mps
+                and math.hypot(dx, dy) < cfg.resume_speed_mps
                 and cfg.workspace_m[0] <= math.hypot(x, y) <= cfg.workspace_m[1]
             )
             self._good_s = self._good_s + self._dt if calm else 0.0
@@ -168,11 +170,21 @@ class Supervisor:
         self.ticks[self.state] += 1
         return self.state
 
+    def glide_time(self, distance_m: float) -> float:
+        """How long the glide back takes: at least resume_ramp_s, and slow enough that its
+        peak speed (1.875 distance / T for a minimum-jerk move) stays at the glide speed."""
+        cfg = self._cfg
+        return max(cfg.resume_ramp_s, 1.875 * distance_m / cfg.resume_glide_speed_mps)
+
+    def start_glide(self, distance_m: float) -> None:
+        """Fix the glide's duration for the distance to cover (called at the resume)."""
+        self._glide_s = self.glide_time(distance_m)
+
     def resume_blend(self, t: float) -> tuple[float, float, float] | None:
         """β, β̇, β̈ (time derivatives) of the glide back after a hold, or None when done."""
         if self.resume_since_s is None:
             return None
-        T = self._cfg.resume_ramp_s
+        T = self._glide_s
         u = (t - self.resume_since_s) / T
         if u >= 1.0:
             self.resume_since_s = None

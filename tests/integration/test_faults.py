@@ -86,13 +86,14 @@ def assert_safe(tmp: Path) -> dict[str, np.ndarray]:
 
 
 def first_hold_after(s: dict[str, np.ndarray], tick: int) -> tuple[int, int]:
-    """(last tick with a fresh master sample before the hold, first HOLD tick) after `tick`."""
-    state = s["safety"]
-    hold = tick + int(np.argmax(state[tick:] == HOLD))
-    assert state[hold] == HOLD, "the slave never held"
+    """(last tick with a fresh master sample, first tick the watchdog holds) after `tick`:
+    the first tick whose arrival gap reaches watchdog + one tick must be a HOLD tick."""
     gap = s["link_gap_ms"]
-    fresh = hold - round(gap[hold])
-    return fresh, hold
+    late = tick + int(np.argmax(gap[tick:] >= 20.5))
+    assert gap[late] >= 20.5, "the link never went silent"
+    assert s["safety"][late] == HOLD, f"not holding {gap[late]:.0f} ms into the silence"
+    fresh = late - round(gap[late])
+    return fresh, late
 
 
 @pytest.fixture

@@ -103,13 +103,16 @@ def test_link_outage_holds_within_watchdog_plus_one_tick_and_resumes_smoothly() 
     last_fresh = outage.start - 1
     assert first_hold - last_fresh == 21  # watchdog 20 ms + one tick
     resumed = first_hold + int(np.argmax(state[first_hold:] == RUN_I))
-    assert outage.stop + 45 <= resumed <= outage.stop + 55  # 50 ms of fresh link
-    # no jump: the reference and the command move by small steps around the resume
+    assert resumed >= outage.stop + 50  # 50 ms of fresh link (and a settled arm) at least
+    # no jump: the command moves by small steps around the resume, and the reference glides
+    # from where the arm is
     around = slice(resumed - 5, resumed + 600)
-    assert np.max(np.abs(np.diff(tr["xref_x_m"][around]))) < 5e-3
-    assert np.max(np.abs(np.diff(tr["xref_y_m"][around]))) < 5e-3
     assert np.max(np.abs(np.diff(tr["U_x_N"][around]))) < 2.0
     assert np.max(np.abs(np.diff(tr["U_y_N"][around]))) < 2.0
+    glide = slice(resumed, resumed + 600)
+    assert np.max(np.abs(np.diff(tr["xref_x_m"][glide]))) < 5e-3
+    assert np.max(np.abs(np.diff(tr["xref_y_m"][glide]))) < 5e-3
+    assert abs(tr["xref_x_m"][resumed] - tr["xs_x_m"][resumed]) < 1e-3  # x̃ = 0
     # and after the glide it follows the master again
     assert np.max(np.abs(tr["xs_x_m"][-500:] - tr["xref_x_m"][-500:])) < 0.02
 

@@ -1,0 +1,94 @@
+"""The delay-robustness findings the README states, demonstrated in-process (SPEC §6)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from common.config import load_config
+from common.engine import run_inproc
+
+NO_SAFETY = ["safety.enabled=false"]  # let the coupling show itself; the supervisor would hold
+
+
+def metrics(*overrides: str) -> dict:
+    return run_inproc(load_config(None, list(overrides))).metrics()
+
+
+def both_ways(delay_ms: float, extra: str = "") -> list[str]:
+    words = f"delay {delay_ms:g}ms {extra}".strip() if delay_ms else extra
+    return [f"network.m2s={words}", f"network.s2m={words}"]
+
+
+def test_direct_at_zero_delay_matches_the_one_way_reproduction() -> None:
+    """With nothing reflected, direct is the paper's one-way scheme bit for bit; with the
+    force reflected to the default therapist it still shows everything SPEC §5 asks for."""
+    one_way = run_inproc(load_config(None, ["run.duration_s=10"]))
+    unfelt = run_inproc(
+        load_config(
+            None, ["run.duration_s=10", "bilateral.mode=direct", "bilateral.reflect_gain=0"]
+        )
+    )
+    ma, mb = one_way.master.trace.columns_dict(), unfelt.master.trace.columns_dict()
+    sa, sb = one_way.slave.trace.columns_dict(), unfelt.slave.trace.columns_dict()
+    for col in ("q1_rad", "q2_rad", "tau1_Nm"):
+        assert np.array_equal(ma[col], mb[col])
+    assert np.array_equal(sa["fe_x_N"], sb["fe_x_N"])
+    m = metrics("bilateral.mode=direct")
+    assert max(m["master"]["tracking_rms_tail_rad"]) < 1e-3
+    assert max(m["master"]["max_abs_error_after_5s_rad"]) < 1e-2
+    # the therapist's yielding excites the slave less, so Ĥ converges more slowly than in
+    # the one-way run (a finding in the README); it still heads for H
+    assert all(abs(h - 2.0) / 2.0 < 0.35 for h in m["slave"]["H_hat_final"])
+    assert 5 < m["slave"]["peak_contact_force_norm_N"] < 100
+    assert m["coupling"]["stable"] and m["coupling"]["channel_energy_injected_J"] < 1e-6
+
+
+def test_direct_coupling_goes_unstable_as_the_round_trip_grows() -> None:
+    short = metrics("run.duration_s=10", "bilateral.mode=direct", *NO_SAFETY, *both_ways(20))
+    assert short["coupling"]["stable"]
+    assert short["slave"]["peak_contact_force_norm_N"] < 20
+    long = metrics("run.duration_s=10", "bilateral.mode=direct", *NO_SAFETY, *both_ways(50))
+    assert not long["coupling"]["stable"]
+    assert long["coupling"]["channel_energy_injected_J"] > 1e3  # the channel is active
+    assert long["coupling"]["unstable_from_s"] < 5
+
+
+@pytest.mark.parametrize(
+    ("delay_ms", "impairment"),
+    [
+        (0, ""), (100, ""), (500, ""),
+        (0, "loss 30%"), (500, "loss 30%"), (100, "loss gemodel 13% 30%"),
+        (100, "50ms distribution pareto loss 10%"),  # jitter: reordering
+        (250, "20ms 25% duplicate 5% reorder 10%"),
+    ],
+    ids=["rtt0", "rtt200", "rtt1000", "rtt0-loss30", "rtt1000-loss30", "rtt200-bursts",
+         "rtt200-jitter", "rtt500-dup-reorder"],
+)  # fmt: skip
+def test_wave_coupling_stays_passive_and_stable(delay_ms: float, impairment: str) -> None:
+    m = metrics("run.duration_s=10", "bilateral.mode=wave", *NO_SAFETY,
+                *both_ways(delay_ms, impairment))  # fmt: skip
+    c, s = m["coupling"], m["slave"]
+    assert c["stable"] and s["finite"] and m["master"]["finite"]
+    assert c["channel_energy_injected_J"] <= 1e-9  # never more out than in
+    assert s["peak_contact_force_norm_N"] < 40
+    assert max(m["master"]["tracking_rms_tail_rad"]) < 2e-3
+
+
+def test_wave_costs_transparency_as_the_round_trip_grows() -> None:
+    near = metrics("run.duration_s=10", "bilateral.mode=wave", *NO_SAFETY, *both_ways(10))
+    far = metrics("run.duration_s=10", "bilateral.mode=wave", *NO_SAFETY, *both_ways(500))
+    assert max(far["coupling"]["force_tracking_rms_N"]) > 3 * max(
+        near["coupling"]["force_tracking_rms_N"]
+    )
+    assert max(far["slave"]["master_slave_rms_m"]) > max(near["slave"]["master_slave_rms_m"])
+
+
+def test_one_way_delay_only_adds_lag() -> None:
+    """The paper's scheme: the slave's own impedance tracking does not change with delay."""
+    near = metrics("run.duration_s=10")
+    far = metrics("run.duration_s=10", *both_ways(250))
+    assert far["coupling"]["stable"]
+    imp_near = max(near["slave"]["impedance_tracking_rms_m"])
+    imp_far = max(far["slave"]["impedance_tracking_rms_m"])
+    assert imp_far < 1.5 * imp_near
