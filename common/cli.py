@@ -54,6 +54,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
         ablation=not args.no_ablation,
         session=args.session,
         key_file=args.key_file,
+        rerun=args.rerun,
     )
     return 0
 
@@ -99,6 +100,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         key_file=args.key_file,
         show_status=not args.quiet,
         figures=not args.no_figures,
+        rerun=args.rerun,
     )
     if args.direct and (cfg.network.m2s or cfg.network.s2m):
         raise ConfigError("--direct runs without the relay: drop --m2s/--s2m (or network.*)")
@@ -112,6 +114,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
         + (f", deadline misses {100 * miss:.3f} %" if miss is not None else "")
         + f"; results in {args.out}/"
     )
+    if metrics["run"].get("interrupted"):
+        console.print("interrupted: the processes were stopped cleanly, outputs are complete")
+        return 130
     return 0
 
 
@@ -282,6 +287,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--no-ablation", action="store_true", help="skip the in-process RBF-off comparison run"
     )
+    p.add_argument(
+        "--rerun",
+        default="save",
+        metavar="SPEC",
+        help="Rerun recording: save (OUT/run.rrd, default), off, spawn, connect[=URL], "
+        "serve[=PORT], save=PATH.rrd",
+    )
     p.set_defaults(func=_cmd_reproduce)
 
     p = sub.add_parser(
@@ -306,6 +318,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--key-file", metavar="FILE", help=f"session key (or ${ENV_KEY})")
     p.add_argument("--quiet", action="store_true", help="no live status table")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument(
+        "--rerun",
+        default="save",
+        metavar="SPEC",
+        help="Rerun recording: save (OUT/run.rrd, default), off, spawn, connect[=URL], "
+        "serve[=PORT], save=PATH.rrd",
+    )
     p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser(

@@ -102,6 +102,17 @@ def add_run_args(p: argparse.ArgumentParser, *, site: bool) -> None:
             action="store_true",
             help="talk to the peer site directly, without the netem relay",
         )
+    p.add_argument(
+        "--rerun",
+        default="off",
+        metavar="SPEC",
+        help="off | spawn | connect[=URL] | serve[=PORT] | save=PATH.rrd (default: off)",
+    )
+    p.add_argument(
+        "--run-id",
+        metavar="ID",
+        help="shared by the processes of one run, so they join one Rerun recording",
+    )
     p.add_argument("--log-level", default="INFO", help="logging level (default: %(default)s)")
 
 

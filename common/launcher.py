@@ -51,6 +51,11 @@ class LaunchOptions:
     peer_timeout_s: float = 30.0
     # extra arguments per role, e.g. {"master": ["--log-level", "DEBUG"]}
     extra_args: dict[str, list[str]] = field(default_factory=dict)
+    # Rerun: "save" (OUT/run.rrd, the default), off, spawn, connect[=URL], serve[=PORT],
+    # save=PATH; every process joins one recording
+    rerun: str = "save"
+    # shared by the processes; derived from the session and the start time when empty
+    run_id: str = ""
 
 
 @dataclass
@@ -87,6 +92,12 @@ class Launch:
         self.pgid: int | None = None
         self.port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.run_id = opts.run_id or f"{opts.session}-{time.strftime('%Y%m%dT%H%M%S')}"
+        from common.viz import parse_rerun_spec
+
+        text = f"save={opts.out_dir / 'run.rrd'}" if opts.rerun == "save" else opts.rerun
+        self.rerun = parse_rerun_spec(text)
+        self.viewer: Any = None
 
     def command(self, role: str) -> list[str]:
         """The command line that starts one role."""
@@ -103,6 +114,8 @@ class Launch:
             cmd += ["-e", self.endpoint]
         if o.key_file and role != "netem":
             cmd += ["--key-file", o.key_file]
+        if self.rerun.enabled:
+            cmd += ["--rerun", str(self.rerun.for_child()), "--run-id", self.run_id]
         return cmd + o.extra_args.get(role, [])
 
     def start(self) -> None:
@@ -110,6 +123,14 @@ class Launch:
         o = self.opts
         o.out_dir.mkdir(parents=True, exist_ok=True)
         (o.out_dir / "config.toml").write_text(config_to_toml(self.cfg), encoding="utf-8")
+        if self.rerun.mode in ("spawn", "serve"):
+            # the launcher hosts the viewer (or the server); the processes connect to it
+            from common.viz import RerunLogger
+
+            self.viewer = RerunLogger(
+                self.rerun, role="launcher", session=o.session, run_id=self.run_id,
+                wall_clock=o.clock == "realtime",
+            )  # fmt: skip
         # the process that listens starts first, so the others find it when they connect
         first = "slave" if o.direct else "netem"
         self._spawn(first)
@@ -166,6 +187,28 @@ class Launch:
             remaining = None if deadline is None else max(0.0, deadline - time.monotonic())
             codes[role] = proc.popen.wait(remaining)
         return codes
+
+    def finish_recording(self) -> str | None:
+        """Merge the processes' parts of the recording into one run.rrd, and save the
+        blueprint next to it as run.rbl; returns the recording's path."""
+        from common.viz import merge_role_files, recording_id_for, save_blueprint
+
+        if self.viewer is not None:
+            self.viewer.close()
+        if self.rerun.mode != "save" or self.rerun.path is None:
+            return None
+        path = self.rerun.path
+        roles = [r for r in self.procs]
+        try:
+            merge_role_files(
+                path, roles, recording_id=recording_id_for(self.opts.session, self.run_id),
+                remove_parts=True,
+            )  # fmt: skip
+        except TelerehabError as exc:
+            log.error("the Rerun recording could not be merged: %s", exc)
+            return None
+        save_blueprint(path.with_suffix(".rbl"))
+        return str(path)
 
     def stop(self, grace_s: float = 10.0) -> None:
         """SIGTERM the group, then SIGKILL what is still there after grace_s."""
@@ -236,12 +279,19 @@ def _status_watch(launch: Launch, stop: threading.Event) -> None:
         session.close()
 
 
+def _raise_interrupt(_signum: int, _frame: Any) -> None:
+    raise KeyboardInterrupt
+
+
 def launch_run(
     cfg: Config, opts: LaunchOptions, run_info: dict[str, Any] | None = None
 ) -> dict[str, Any]:
     """Run the three processes to the end (or Ctrl-C) and merge their outputs; the metrics."""
     launch = Launch(cfg, opts)
     started = time.perf_counter()
+    if threading.current_thread() is threading.main_thread():
+        # SIGTERM ends a run like Ctrl-C: every process stops cleanly, outputs are merged
+        signal.signal(signal.SIGTERM, _raise_interrupt)
     watcher_stop = threading.Event()
     interrupted = False
     try:
@@ -260,6 +310,7 @@ def launch_run(
         watcher_stop.set()
         launch.stop()
     wall_s = time.perf_counter() - started
+    recording = launch.finish_recording()
     info = {
         "transport": "zenoh",
         "clock": opts.clock,
@@ -267,6 +318,8 @@ def launch_run(
         "session": opts.session,
         "exit_codes": codes,
         "interrupted": interrupted,
+        "run_id": launch.run_id,
+        "recording": recording,
         **(run_info or {}),
     }
     metrics = merge_run(opts.out_dir, wall_s=wall_s, run_info=info, figures=opts.figures)

@@ -33,6 +33,31 @@ def rbf_off_ablation(cfg: Config, with_rbf: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def save_inproc_recording(result: Any, out_dir: Path, rerun: str) -> Path | None:
+    """The in-process run as one Rerun recording (both sites' traces, after the fact)."""
+    from common.viz import RerunLogger, columns_from_rows, parse_rerun_spec, save_blueprint
+
+    spec = parse_rerun_spec(f"save={out_dir / 'run.rrd'}" if rerun == "save" else rerun)
+    cfg = result.cfg
+    with RerunLogger(
+        spec,
+        role="inproc",
+        session="inproc",
+        run_id=f"inproc-{cfg.run.seed}",
+        wall_clock=False,
+        H_true_kg=cfg.slave.H_true_kg,
+        link_lengths_m=(cfg.arm.r1_m, cfg.arm.r2_m),
+        rest_point_m=result.slave.patient_rest,
+        split_files=False,
+    ) as viz:
+        for role, core in (("master", result.master), ("slave", result.slave)):
+            rows, _ = core.trace.since(0)
+            viz.log_rows(role, columns_from_rows(rows, core.trace.columns))
+    if spec.path is not None:
+        save_blueprint(spec.path.with_suffix(".rbl"))
+    return spec.path
+
+
 def print_network(metrics: dict[str, Any], console: Console) -> None:
     """Per direction: sent, delivered, dropped, rejected, latency."""
     table = Table(title="network")
@@ -74,7 +99,11 @@ def print_summary(metrics: dict[str, Any], out_dir: Path, console: Console | Non
     console.print(
         f"{how}: wall {timing['wall_s']:.2f} s" + (f", {rtf:.1f}x real time" if rtf else "")
     )
-    console.print(f"results in {out_dir}/: metrics.json, traces.parquet, figures/")
+    recording = metrics["run"].get("recording")
+    console.print(
+        f"results in {out_dir}/: metrics.json, traces.parquet, figures/"
+        + (f", run.rrd (open it with: rerun {recording})" if recording else "")
+    )
 
 
 def reproduce(
@@ -86,6 +115,7 @@ def reproduce(
     ablation: bool = True,
     session: str = "reproduce",
     key_file: str | None = None,
+    rerun: str = "save",
     console: Console | None = None,
 ) -> dict[str, Any]:
     """Run the experiment, write the output folder, print the checks; return the metrics."""
@@ -96,6 +126,8 @@ def reproduce(
         master, slave = result.master.trace.table(), result.slave.trace.table()
         if ablation:
             metrics["ablation"] = {"rbf_off": rbf_off_ablation(cfg, metrics["master"])}
+        if rerun != "off":
+            metrics["run"]["recording"] = str(save_inproc_recording(result, out_dir, rerun))
         write_outputs(out_dir, metrics, master, slave, figures=figures)
     else:
         from common.launcher import LaunchOptions, launch_run
@@ -108,6 +140,7 @@ def reproduce(
             clock="lockstep",
             key_file=key_file,
             figures=figures,
+            rerun=rerun,
         )
         metrics = launch_run(cfg, opts, info)
         if ablation:

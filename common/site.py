@@ -65,6 +65,10 @@ class SiteOptions:
     start_lead_s: float = 0.2
     # status publication period [ticks]
     status_every: int = 100
+    # Rerun: off | spawn | connect[=URL] | serve[=PORT] | save=PATH (docs/RERUN.md)
+    rerun: str = "off"
+    # run id shared by the processes of one run: they join one Rerun recording
+    run_id: str = ""
     # trace flush period [ticks] (a killed site loses at most this many rows); small
     # batches keep each flush (~0.3 ms) well inside one 1 ms tick
     flush_every: int = 250
@@ -97,6 +101,13 @@ class _Stop:
 
         signal.signal(signal.SIGINT, handler)
         signal.signal(signal.SIGTERM, handler)
+
+
+def start_state_of(core: Any) -> tuple[float, float, float, float]:
+    """The joint state a site's arm started in (the slave's from its start pose)."""
+    from master_site.core import start_state
+
+    return start_state(core.cfg, load_trajectory(core.cfg))
 
 
 def make_core(cfg: Config, role: Role, boot_ns: int) -> Any:
@@ -140,6 +151,10 @@ class Site:
         self._trace_file: TraceFile | None = None
         self._status_extra: dict[str, Any] = {}
         self._lockstep: _Lockstep | None = None
+        self._viz: Any = None
+        self._viz_cursor = 0
+        self._viz_events = 0
+        self._wall_offset_ns = time.time_ns() - time.monotonic_ns()
 
     # -- Zenoh callbacks (Zenoh threads) -----------------------------------------------------
 
@@ -209,6 +224,59 @@ class Site:
         if self._trace_file is not None:
             self._trace_file.write(self.core.trace.take_new())
 
+    def _open_viz(self) -> None:
+        """The Rerun stream of this process (nothing when --rerun off)."""
+        from common.viz import RerunLogger, parse_rerun_spec
+
+        spec = parse_rerun_spec(self.opts.rerun)
+        if not spec.enabled:
+            return
+        cfg = self.cfg
+        x0, y0 = self.core.arm.fk(*start_state_of(self.core)[:2])
+        rest = cfg.patient.rest_m if cfg.patient.rest_m is not None else (x0, y0)
+        self._viz = RerunLogger(
+            spec,
+            role=self.role,
+            session=self.opts.session,
+            run_id=self.opts.run_id or f"{self.opts.session}-{self.boot_ns}",
+            wall_clock=self.opts.clock == "realtime",
+            H_true_kg=cfg.slave.H_true_kg,
+            link_lengths_m=(cfg.arm.r1_m, cfg.arm.r2_m),
+            rest_point_m=rest,
+        )
+
+    def _log_viz(self, defer: bool) -> None:
+        """Send the trace rows since the last call (batched), and new safety events."""
+        viz = self._viz
+        if viz is None:
+            return
+        from common.viz import columns_from_rows
+
+        start = self._viz_cursor
+        rows, self._viz_cursor = self.core.trace.since(start)
+        if rows:
+            cols = columns_from_rows(rows, self.core.trace.columns)
+            if self.timing is not None:
+                started = self.timing.arrays()["start_ns"][start : start + len(rows)]
+                if len(started) == len(rows):
+                    cols["wall_ns"] = started + self._wall_offset_ns
+            viz.log_rows(self.role, cols, defer=defer)
+        if self.role == "slave":
+            transitions = self.core.supervisor.transitions
+            for tr in transitions[self._viz_events :]:
+                viz.log_event(
+                    f"safety {tr.before} -> {tr.after} ({tr.reason}, link gap "
+                    f"{tr.gap_s * 1e3:.0f} ms)",
+                    "WARN" if tr.after == "HOLD" else "INFO",
+                    sim_time_s=tr.t_s,
+                )
+            self._viz_events = len(transitions)
+
+    def _close_viz(self) -> None:
+        if self._viz is not None:
+            self._log_viz(defer=False)
+            self._viz.close()
+
     # -- the run ----------------------------------------------------------------------------
 
     def run(self) -> SiteReport:
@@ -218,6 +286,7 @@ class Site:
         if opts.out_dir is not None:
             opts.out_dir.mkdir(parents=True, exist_ok=True)
             self._trace_file = TraceFile(opts.out_dir / self.role, self.core.trace.columns)
+        self._open_viz()
         n_ticks = self.cfg.run.n_ticks
         completed = False
         error: str | None = None
@@ -281,6 +350,7 @@ class Site:
             watch.close()
         finally:
             session.close()
+            self._close_viz()
         wall_s = time.perf_counter() - wall_start
         report = self._write_outputs(completed, wall_s, error)
         if error is not None and not self._stop.event.is_set():
@@ -359,6 +429,7 @@ class Site:
         status_every, flush_every = self.opts.status_every, self.opts.flush_every
         clock = time.monotonic_ns
         wall = time.time_ns
+        viz = self._viz
         for k in range(n_ticks):
             if stop.is_set():
                 raise _Stopped
@@ -375,6 +446,12 @@ class Site:
                     self.received += 1
             core.step()
             timing.record(begin, clock())
+            if viz is not None:
+                # a batch is queued every 100 ticks and sent a piece per tick, so no tick
+                # pays for a whole batch (docs/RERUN.md)
+                if (k + 1) % status_every == 0:
+                    self._log_viz(defer=True)
+                viz.pump()
             if (k + 1) % flush_every == 0:
                 self._flush_trace()
             if (k + 1) % status_every == 0:
@@ -508,6 +585,8 @@ class _Lockstep:
             k = core.k
             if k % self._flush_every == 0:
                 site._flush_trace()
+            if k % 1000 == 0:
+                site._log_viz(defer=False)
             if k % self._status_every == 0:
                 site._publish_status(self.status_pub)
             if k >= self.n_ticks:
@@ -579,8 +658,13 @@ def site_main(role: Role, argv: list[str] | None = None) -> int:
 
     def build(args: argparse.Namespace) -> Callable[[], Any]:
         cfg = resolve_config(args)
+        from common.viz import parse_rerun_spec
+
+        parse_rerun_spec(args.rerun)  # a bad --rerun fails here, with its own message
         opts = SiteOptions(
             role=role,
+            rerun=args.rerun,
+            run_id=args.run_id or "",
             session=args.session,
             zenoh=zenoh_options(args, "auto"),
             clock=args.clock,

@@ -39,6 +39,10 @@ class TraceBuffer:
         """All rows as an Arrow table, column names prefixed with `prefix`."""
         return rows_to_table(self._rows, self.columns, prefix)
 
+    def since(self, cursor: int) -> tuple[list[tuple[float, ...]], int]:
+        """Rows appended after `cursor` and the new cursor (each reader keeps its own)."""
+        return self._rows[cursor:], len(self._rows)
+
     def take_new(self) -> list[tuple[float, ...]]:
         """Rows appended since the last call (for incremental writing)."""
         new = self._rows[self._flushed :]

@@ -60,6 +60,9 @@ class RelayOptions:
     peer_timeout_s: float = 30.0
     # realtime: how long to keep going after both sites have left [s]
     linger_s: float = 0.5
+    # Rerun: off | spawn | connect[=URL] | serve[=PORT] | save=PATH (docs/RERUN.md)
+    rerun: str = "off"
+    run_id: str = ""
 
 
 class Relay:
@@ -90,6 +93,7 @@ class Relay:
         self._done = threading.Event()
         self._error: str | None = None
         self._last_progress = time.monotonic()
+        self._viz: Any = None
 
     # -- forwarding -------------------------------------------------------------------------
 
@@ -151,11 +155,48 @@ class Relay:
             self._delivered[_RECEIVER[d]] += len(due)
         self._have = {d: False for d in DIRECTIONS}
         self._last_progress = time.monotonic()
+        if k % 100 == 0:
+            self._log_viz(now * 1e-9)
         self.tick = k + 1
         for role, pub in self._grants.items():
             pub.put(encode(Grant(k, self._delivered[role])))
         if self.tick >= self.cfg.run.n_ticks:
             self._done.set()
+
+    def _open_viz(self) -> None:
+        from common.viz import RerunLogger, parse_rerun_spec
+
+        spec = parse_rerun_spec(self.opts.rerun)
+        if spec.enabled:
+            self._viz = RerunLogger(
+                spec,
+                role="netem",
+                session=self.opts.session,
+                run_id=self.opts.run_id or f"{self.opts.session}-{time.time_ns()}",
+                wall_clock=self.opts.clock == "realtime",
+            )
+            for d, text in self.settings().items():
+                self._viz.log_netem_settings(d, text or "(none)", sim_time_s=0.0)
+
+    def _log_viz(self, sim_time_s: float) -> None:
+        """One sample of each direction's statistics (call with the lock held)."""
+        viz = self._viz
+        if viz is None:
+            return
+        wall = time.time_ns()
+        stats = self.pair.stats()
+        for d in DIRECTIONS:
+            s = stats[d]
+            p50 = (s.get("latency_ms") or {}).get("p50")
+            viz.log_network(
+                d,
+                sim_time_s,
+                float("nan") if p50 is None else p50,
+                s["delivered"],
+                s["dropped"],
+                s["in_flight"],
+                wall_ns=wall,
+            )
 
     def _fail(self, message: str) -> None:
         self._error = message
@@ -193,6 +234,11 @@ class Relay:
             event = {"tick": self.tick, "t_mono_ns": time.monotonic_ns(), **self.settings()}
             self.events.append(event)
         log.info("netem reconfigured at tick %d: %s", self.tick, self.settings())
+        if self._viz is not None:
+            with self._lock:
+                for d, text in self.settings().items():
+                    self._viz.log_netem_settings(d, text or "(none)")
+                self._viz.log_event(f"netem reconfigured: {self.settings()}")
         if self._events_pub is not None:
             self._events_pub.put(json.dumps({"role": "netem", "event": "reconfigured", **event}))
         return self.settings()
@@ -227,6 +273,7 @@ class Relay:
         lockstep = opts.clock == "lockstep"
         started = time.perf_counter()
         error = None
+        self._open_viz()
         session = open_session(opts.zenoh)
         try:
             # lockstep must not lose a sample; in realtime a stalled peer must not stall us
@@ -276,6 +323,8 @@ class Relay:
             watch.close()
         finally:
             session.close()
+            if self._viz is not None:
+                self._viz.close()
         metrics = {
             "schema": "telerehab.netem/1",
             "role": "netem",
@@ -317,6 +366,7 @@ class Relay:
         dt_ns = self.cfg.run.dt_ns
         gone_since: int | None = None
         spin_ns = 200_000
+        next_viz = t0
         while not self.stop.is_set():
             with self._lock:
                 now = time.monotonic_ns()
@@ -325,6 +375,9 @@ class Relay:
                     if due:
                         self._forward(d, due)
                 self.tick = (now - t0) // dt_ns
+                if now >= next_viz:
+                    self._log_viz((now - t0) * 1e-9)
+                    next_viz = now + 100_000_000
                 nxt = self.pair.next_due_ns()
                 wait_ns = 10_000_000 if nxt is None else nxt - now - spin_ns
                 if wait_ns > 0:
@@ -374,7 +427,12 @@ def relay_main(argv: list[str] | None = None) -> int:
             s2m=args.s2m if args.s2m is not None else net.s2m,
         )
         cfg = dataclasses.replace(cfg, network=net)
+        from common.viz import parse_rerun_spec
+
+        parse_rerun_spec(args.rerun)
         opts = RelayOptions(
+            rerun=args.rerun,
+            run_id=args.run_id or "",
             session=args.session,
             zenoh=zenoh_options(args, "router"),
             clock=args.clock,

@@ -47,6 +47,8 @@ class SlaveCore:
         self.state = (x, y, dx, dy)
         self._hold = (x, y, dx, dy, 0.0, 0.0)
         self.patient = make_patient(cfg.patient, (x, y))
+        # where the patient's arm rests [m] (display)
+        self.patient_rest = cfg.patient.rest_m if cfg.patient.rest_m is not None else (x, y)
         self.impedance = AdaptiveImpedance(cfg.slave, self.dt)
         self.H_true = cfg.slave.H_true_kg
         self._gamma_H = cfg.slave.gamma_H

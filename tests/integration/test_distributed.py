@@ -317,3 +317,21 @@ def test_process_waits_for_its_peers_then_gives_up_clearly(tmp_path: Path) -> No
     assert out.returncode == 2
     assert "waiting for its peers" in out.stderr
     assert time.monotonic() - start < 20
+
+
+def test_a_sweep_row_gives_the_same_metrics_in_process_and_over_zenoh(tmp_path: Path) -> None:
+    """One bilateral condition with delay and loss, once in-process and once as three
+    processes in lockstep: every metric of the row agrees, except the wall time."""
+    from common.sweep import parse_sweep, run_condition_inproc, run_condition_zenoh
+
+    spec = parse_sweep(
+        '[sweep]\nbase = { "run.duration_s" = 1.0, "safety.enabled" = false }\n'
+        '[[sweep.runs]]\n"bilateral.mode" = "wave"\n"network.delay_ms" = 30\n'
+        '"network.loss_percent" = 10\nseed = 4\n'
+    )
+    cond = spec.conditions[0]
+    inproc = run_condition_inproc(spec.base, cond)
+    zenoh = run_condition_zenoh(spec.base, cond, tmp_path)
+    inproc.pop("wall_s")
+    zenoh.pop("wall_s")
+    assert zenoh == inproc

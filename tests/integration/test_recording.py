@@ -1,0 +1,90 @@
+"""One Rerun recording for the three processes, complete after a normal end and after a
+SIGTERM; and a clean shutdown that leaves every output readable."""
+
+from __future__ import annotations
+
+import collections
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import pytest
+from rerun.chunk import RrdReader
+
+from common.protocol import SAFETY_STATES
+from common.tracefile import read_trace
+from common.viz import entity_paths
+
+pytestmark = pytest.mark.integration
+
+
+def counts(path: Path) -> collections.Counter[str]:
+    c: collections.Counter[str] = collections.Counter()
+    for chunk in RrdReader(path).stream():
+        if not chunk.is_static:
+            c[chunk.entity_path.lstrip("/")] += chunk.num_rows
+    return c
+
+
+def test_a_lockstep_run_leaves_one_complete_recording(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    done = subprocess.run(
+        [sys.executable, "-m", "common.cli", "run", "--clock", "lockstep", "--duration", "1",
+         "--quiet", "--no-figures", "--out", str(out)],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    rrd = out / "run.rrd"
+    assert rrd.exists() and (out / "run.rbl").exists()
+    assert not list(out.glob("run.*.rrd"))  # the parts were merged away
+    [recording] = RrdReader(rrd).recordings()
+    assert recording.application_id == "telerehab"
+    c = counts(rrd)
+    for source in ("master", "slave"):
+        for entity in entity_paths(source):
+            assert c[entity.lstrip("/")] == 1000, entity
+    assert c["network/m2s/latency_ms"] == 10  # the relay, every 100 ticks
+    assert c["arm/master/links"] > 0 and c["arm/slave/force"] > 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["run"]["recording"] == str(rrd)
+
+
+def test_sigterm_ends_the_run_cleanly_with_every_output_readable(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "common.cli", "run", "--clock", "realtime", "--duration", "30",
+         "--quiet", "--no-figures", "--out", str(out)],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    try:
+        # running: the slave's trace stream has rows on disk
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            stream = out / "slave" / "slave.arrows"
+            if stream.exists() and stream.stat().st_size > 100_000:
+                break
+            assert proc.poll() is None, proc.stdout.read() if proc.stdout else ""
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGTERM)
+        output, _ = proc.communicate(timeout=90)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, output
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["run"]["interrupted"]
+    assert pq.read_table(out / "traces.parquet").num_rows > 500
+    slave = json.loads((out / "slave" / "slave.json").read_text())
+    trace = read_trace(out / "slave" / "slave")
+    assert trace.num_rows == slave["ticks"]
+    states = trace.column("safety").to_numpy()
+    assert SAFETY_STATES[int(states[-1])] == "STOPPED"  # held, ramped down, braked
+    assert "HOLD" in {SAFETY_STATES[int(s)] for s in states[-300:]}
+    c = counts(out / "run.rrd")
+    for role in ("master", "slave"):
+        ticks = json.loads((out / role / f"{role}.json").read_text())["ticks"]
+        assert c[f"{role}/position/{'joint1' if role == 'master' else 'x'}"] == ticks
