@@ -176,6 +176,8 @@ if _dir and _role:
                     states[_r._RECEIVER[d]] = [[p, a] for p, a in due]
                 self._have = {d: False for d in _r.DIRECTIONS}
                 self._last_progress = time.monotonic()
+                if k % 100 == 0 and hasattr(self, "_log_viz"):
+                    self._log_viz(now * 1e-9)
                 self.tick = k + 1
                 for role, pub in self._grants.items():
                     pub.put(_mp.packb({"tick": k, "delivered": self._delivered[role],

@@ -102,6 +102,8 @@ def make_plots(rows: list[dict[str, Any]], out_dir: Path) -> list[Path]:
         paths.append(path)
     if len(losses) > 1:
         for (mode,), group in sorted(_groups(with_rtt, "mode").items(), key=str):
+            if len({_loss(r) for r in group}) < 2:
+                continue  # a heatmap needs loss to vary for this mode
             rtts = sorted({r["rtt_ms"] for r in group})
             grid = np.full((len(losses), len(rtts)), np.nan)
             force = np.full_like(grid, np.nan)
