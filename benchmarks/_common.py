@@ -416,18 +416,38 @@ def process_cpu_ticks(pid: int, *, reaped_children: bool = False) -> int:
     return ticks
 
 
+def _proc_table() -> dict[int, tuple[int, int, int, str]]:
+    """Every process: pid -> (ppid, start time, utime+stime+cutime+cstime [ticks], name)."""
+    out = {}
+    for p in Path("/proc").iterdir():
+        if not p.name.isdigit():
+            continue
+        with contextlib.suppress(OSError, ValueError, IndexError):
+            stat = (p / "stat").read_text()
+            name = stat[stat.index("(") + 1 : stat.rindex(")")]
+            f = stat[stat.rindex(")") + 2 :].split()
+            ticks = int(f[11]) + int(f[12]) + int(f[13]) + int(f[14])
+            out[int(p.name)] = (int(f[1]), int(f[19]), ticks, name)
+    return out
+
+
 class CpuSampler:
-    """/proc/stat at the start and end of a measurement (and every period_s in between):
-    the CPU time the whole machine used and the share our own processes used (this one, its
-    ended children, and the live ones of `children`), so that a figure measured while other
-    jobs held the CPUs can be recognised."""
+    """CPU time used during a measurement by our own processes and by everybody else's.
+
+    Per-process accounting (/proc/PID/stat, with the children each process has reaped), not
+    /proc/stat: on this tickless VM the machine-wide counters miss much of the short 1 kHz
+    bursts. Others = every process outside this one's tree, alive at the end (a job that
+    started and ended in between counts only through a parent that is still alive).
+    /proc/stat is still sampled every period_s for a busy-% time series (a hint).
+    """
 
     def __init__(self, children: Children | None = None, period_s: float = 0.1) -> None:
         self.period_s = period_s
         self.children = children
         self.samples: list[tuple[int, list[int]]] = []
-        self._own0 = 0
-        self._own1 = 0
+        self._t0 = self._t1 = 0
+        self._procs0: dict[int, tuple[int, int, int, str]] = {}
+        self._procs1: dict[int, tuple[int, int, int, str]] = {}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
 
@@ -436,34 +456,57 @@ class CpuSampler:
         with open("/proc/stat", encoding="ascii") as f:
             return [int(v) for v in f.readline().split()[1:]]
 
-    def _own(self) -> int:
-        ticks = process_cpu_ticks(os.getpid(), reaped_children=True)
-        if self.children is not None:
-            ticks += sum(
-                process_cpu_ticks(c.popen.pid)
-                for c in self.children.all
-                if c.popen.returncode is None
-            )
-        return ticks
-
     def _run(self) -> None:
         while not self._stop.is_set():
             self.samples.append((time.monotonic_ns(), self._read()))
             self._stop.wait(self.period_s)
 
     def __enter__(self) -> CpuSampler:
-        self._own0 = self._own()
+        self._procs0 = _proc_table()
+        self._t0 = time.monotonic_ns()
         self._thread.start()
         return self
 
     def __exit__(self, *exc: object) -> None:
-        self._own1 = self._own()
+        self._procs1 = _proc_table()
+        self._t1 = time.monotonic_ns()
         self._stop.set()
         self._thread.join()
         self.samples.append((time.monotonic_ns(), self._read()))
 
+    def usage(self) -> dict[str, Any]:
+        """ours and others [% of one core], and the busiest other processes."""
+        me = os.getpid()
+        end = self._procs1
+        own: set[int] = set()
+        for pid in end:
+            q, seen = pid, 0
+            while q > 1 and seen < 64:
+                if q == me:
+                    own.add(pid)
+                    break
+                q = end[q][0] if q in end else 0
+                seen += 1
+        hz = os.sysconf("SC_CLK_TCK")
+        wall_s = max((self._t1 - self._t0) / 1e9, 1e-9)
+        ours = others = 0.0
+        busy: list[tuple[str, float]] = []
+        for pid, (_ppid, start, ticks, name) in end.items():
+            before = self._procs0.get(pid)
+            delta = ticks - before[2] if before is not None and before[1] == start else ticks
+            pct = 100.0 * delta / hz / wall_s
+            if pid in own:
+                # our own tree: this process and every live descendant (reaped ones are in
+                # their parents' cutime)
+                ours += pct
+            else:
+                others += pct
+                if pct > 5:
+                    busy.append((f"{pid} {name}", pct))
+        return {"ours_pct": ours, "others_pct": others, "busy": sorted(busy, key=lambda x: -x[1])}
+
     def series(self) -> dict[str, np.ndarray]:
-        """Per interval: end time [ns, monotonic], busy % of all CPUs, steal %."""
+        """Per interval of /proc/stat: end time [ns, monotonic], busy % of all CPUs, steal %."""
         t = np.array([s[0] for s in self.samples], dtype=np.int64)
         c = np.array([s[1] for s in self.samples], dtype=np.int64)
         d = np.diff(c, axis=0)
@@ -477,19 +520,13 @@ class CpuSampler:
         }
 
     def report(self) -> str:
-        """Machine CPU use over the measurement, ours and the others', in % of one core."""
-        if len(self.samples) < 2:
-            return "no CPU samples"
-        d = np.array(self.samples[-1][1]) - np.array(self.samples[0][1])
-        wall_s = (self.samples[-1][0] - self.samples[0][0]) / 1e9
-        hz = os.sysconf("SC_CLK_TCK")
-        busy = (d.sum() - d[3] - d[4]) / hz / wall_s * 100
-        steal = (d[7] if d.size > 7 else 0) / hz / wall_s * 100
-        own = (self._own1 - self._own0) / hz / wall_s * 100
+        """CPU used over the measurement, ours and the other jobs', in % of one core."""
+        u = self.usage()
+        top = ", ".join(f"{n} {p:.0f}%" for n, p in u["busy"][:3])
         return (
-            f"CPU over the measurement, in % of one core ({os.cpu_count()} cores): "
-            f"all {busy:.0f} %, ours {own:.0f} %, other jobs {max(busy - own, 0):.0f} %, "
-            f"steal {steal:.0f} %"
+            f"CPU over the measurement, in % of one core ({os.cpu_count()} cores): ours "
+            f"{u['ours_pct']:.0f} %, other jobs {u['others_pct']:.0f} %"
+            + (f" ({top})" if top else "")
         )
 
 
@@ -803,7 +840,7 @@ def _zrelay(args: argparse.Namespace) -> int:
 def _patched_relay(argv: Sequence[str]) -> int:
     """The real relay (`netem.relay.relay_main`) with the two changes this benchmark suite
     recommends for netem/relay.py, so that their effect can be measured (nothing else
-    differs):
+    differs; the two methods are copies of the relay's at commit d9bfd6a with the changes):
 
     1. `_on_realtime`'s callback wakes the timer loop (`_wake.notify()`) only when the
        message it pushed is due before the time the loop sleeps towards. Unpatched, every
@@ -840,6 +877,7 @@ def _patched_relay(argv: Sequence[str]) -> int:
         dt_ns = self.cfg.run.dt_ns
         gone_since: int | None = None
         spin_ns = 200_000
+        next_viz = t0
         while not self.stop.is_set():
             with self._lock:
                 now = time.monotonic_ns()
@@ -848,6 +886,9 @@ def _patched_relay(argv: Sequence[str]) -> int:
                     if due:
                         self._forward(d, due)
                 self.tick = (now - t0) // dt_ns
+                if now >= next_viz and hasattr(self, "_log_viz"):
+                    self._log_viz((now - t0) * 1e-9)
+                    next_viz = now + 100_000_000
                 nxt = self.pair.next_due_ns()
                 wait_ns = 10_000_000 if nxt is None else nxt - now - spin_ns
                 if wait_ns > 0:

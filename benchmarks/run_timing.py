@@ -1,7 +1,7 @@
 """Timing of whole runs: realtime deadline misses and stalls (and their cause), lockstep speed.
 
     python benchmarks/run_timing.py [--parts realtime,loops,lockstep] [--duration 20]
-                                    [--loop-seconds 6] [--keep DIR] [--json FILE]
+                                    [--loop-seconds 5] [--keep DIR] [--json FILE]
 
 realtime: `python -m common.cli run --clock realtime --duration 20 --quiet --no-figures`;
     prints per site the deadline-miss rate (target < 0.1 %), period jitter (p99 target
@@ -74,9 +74,11 @@ LOOP_VARIANTS = (
     "site+gc.freeze",
     "site+flush1000",
     "site+flush1000+numpy.ma",
+    "site+spin100",
 )
-# flush: every SiteOptions.flush_every ticks, as the site; flushN: every N ticks instead
-LOOP_MODIFIERS = ("zenoh", "flush", "flushN", "gc.disable", "gc.freeze", "numpy.ma")
+# flush: every SiteOptions.flush_every ticks, as the site; flushN: every N ticks instead;
+# spinN: the Pacer spins the last N µs before each deadline (default 300, as the site)
+LOOP_MODIFIERS = ("zenoh", "flush", "flushN", "spinN", "gc.disable", "gc.freeze", "numpy.ma")
 
 
 def loop_modifiers(variant: str) -> set[str]:
@@ -84,7 +86,9 @@ def loop_modifiers(variant: str) -> set[str]:
     base, *mods = variant.split("+")
     if base not in ("core", "site"):
         raise SystemExit(f"loop variant {variant!r} must start with core or site")
-    bad = {m for m in mods if m not in LOOP_MODIFIERS and not re.fullmatch(r"flush\d+", m)}
+    bad = {
+        m for m in mods if m not in LOOP_MODIFIERS and not re.fullmatch(r"(flush|spin)\d+", m)
+    }
     if bad:
         raise SystemExit(f"loop variant {variant!r}: unknown {sorted(bad)}; use {LOOP_MODIFIERS}")
     out = set(mods) | ({"zenoh", "flush"} if base == "site" else set())
@@ -247,7 +251,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="comma list of realtime, loops, lockstep (default: %(default)s)",
     )
     p.add_argument("--duration", type=float, default=20.0, help="simulated seconds per run")
-    p.add_argument("--loop-seconds", type=float, default=6.0, help="seconds per loop variant")
+    p.add_argument("--loop-seconds", type=float, default=5.0, help="seconds per loop variant")
     p.add_argument(
         "--loop-variants",
         default=",".join(LOOP_VARIANTS),
@@ -585,23 +589,33 @@ def part_realtime(args: argparse.Namespace, work: Path, out: dict[str, Any]) -> 
                 f"{'yes' if other_stalled else 'no':>6}{busy:>5.0f}  {cause}"
             )
         res["sites"][role]["stall_analysis"] = rows
-        # GC and flush overall
-        if gd.size:
-            per_gen = {
-                int(g): (int((gg == g).sum()), float(gd[gg == g].max() / 1e6))
-                for g in np.unique(gg)
-            }
-        else:
-            per_gen = {}
+        # GC passes during the tick loop (first tick's start to last tick's end) and before
+        tim = timings[role]
+        in_loop = (gs >= tim["start_ns"][0]) & (gs <= tim["end_ns"][-1])
         res["sites"][role]["gc"] = {
-            str(k): {"count": v[0], "max_ms": v[1]} for k, v in per_gen.items()
+            where: {
+                str(int(g)): {
+                    "count": int(((gg == g) & sel).sum()),
+                    "max_ms": float(gd[(gg == g) & sel].max() / 1e6),
+                    "total_ms": float(gd[(gg == g) & sel].sum() / 1e6),
+                }
+                for g in np.unique(gg[sel])
+            }
+            for where, sel in (("loop", in_loop), ("outside", ~in_loop))
         }
         res["sites"][role]["flush_ms"] = [float(x / 1e6) for x in fd]
     print()
     for role in ("master", "slave"):
         g = res["sites"][role]["gc"]
         f = res["sites"][role]["flush_ms"]
-        gtxt = ", ".join(f"gen{k} {v['count']}x max {v['max_ms']:.2f} ms" for k, v in g.items())
+        gtxt = "; ".join(
+            f"{where}: "
+            + (
+                ", ".join(f"gen{k} {v['count']}x max {v['max_ms']:.2f} ms" for k, v in gw.items())
+                or "none"
+            )
+            for where, gw in g.items()
+        )
         ftxt = (
             (
                 f"{len(f)} flushes: first {f[0]:.1f} ms, median {np.median(f[1:] or f):.1f} ms, "
@@ -610,7 +624,7 @@ def part_realtime(args: argparse.Namespace, work: Path, out: dict[str, Any]) -> 
             if f
             else "no flushes"
         )
-        print(f"  {role}: GC {gtxt or 'none'}; {ftxt}; stall causes {causes[role]}")
+        print(f"  {role}: GC passes ({gtxt}); {ftxt}; stall causes {causes[role]}")
     relay_gc = inst.get("netem", {}).get("gc", {})
     if relay_gc:
         rg = np.asarray(relay_gc["gen"])
@@ -688,7 +702,11 @@ def loop_worker(args: argparse.Namespace) -> int:
         gc.freeze()
     gc.callbacks.append(on_gc)
     n = int(seconds * 1000)
-    pacer = Pacer(cfg.run.dt_ns, time.monotonic_ns() + 20_000_000)
+    spin_ns = 300_000  # Pacer's default, as the site
+    for m in mods:
+        if m.startswith("spin") and m[4:].isdigit():
+            spin_ns = int(m[4:]) * 1000
+    pacer = Pacer(cfg.run.dt_ns, time.monotonic_ns() + 20_000_000, spin_ns=spin_ns)
     timing = TickTiming(pacer)
     f_start, f_dur = array("q"), array("q")
     clock, wall = time.monotonic_ns, time.time_ns
@@ -861,7 +879,8 @@ def part_loops(args: argparse.Namespace, out: dict[str, Any]) -> None:
     )
     print(
         f"{'variant':<24}{'miss %':>7}{'jit p99':>8}{'late max':>9}{'work p50/p99':>13}"
-        f"{'stalls':>7}{'GC passes (max ms)':>24}{'flush 1st/med ms':>17}{'others %':>9}"
+        f"{'stalls':>7}{'GC passes (max ms)':>24}{'flush 1st/med ms':>17}{'loop %':>7}"
+        f"{'others %':>9}"
     )
     res = {}
     me = str(Path(__file__).resolve())
@@ -886,7 +905,8 @@ def part_loops(args: argparse.Namespace, out: dict[str, Any]) -> None:
             x["sched_ms"] = sc
             x["cause"] = classify(x["excess_ms"], x["flush_ms"], x["gc_ms"], sc)
         r["cpu"] = cpu.report()
-        others = re.search(r"other jobs (\d+) %", r["cpu"])
+        usage = cpu.usage()
+        loop_pct = 100.0 * process_cpu_ticks(loop.popen.pid, reaped_children=False)
         res[v] = r
         sm = r["summary"]
         gc_txt = " ".join(

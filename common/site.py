@@ -134,7 +134,8 @@ class Site:
         self.boot_ns = time.time_ns()
         self.core = make_core(cfg, opts.role, self.boot_ns)
         self._stop = _Stop(stop)
-        self._inbox: queue.SimpleQueue[tuple[str, bytes, bytes | None]] = queue.SimpleQueue()
+        # (kind, payload, attachment, arrival wall clock [ns]) from the Zenoh threads
+        self._inbox: queue.SimpleQueue[tuple[str, bytes, bytes | None, int]] = queue.SimpleQueue()
         self._signer = Signer(opts.key, opts.session) if opts.key else None
         self._out_key = self.keys.outbound(self.role)
         self._in_key = self.keys.inbound(self.role, opts.direct)
@@ -165,8 +166,14 @@ class Site:
                 sample.payload.to_bytes(), att.to_bytes() if att is not None else None
             )
             return
+        # stamped on arrival: the latency is the link's, not the wait for the next tick
         self._inbox.put(
-            ("d", sample.payload.to_bytes(), att.to_bytes() if att is not None else None)
+            (
+                "d",
+                sample.payload.to_bytes(),
+                att.to_bytes() if att is not None else None,
+                time.time_ns(),
+            )
         )
 
     def _on_grant(self, sample: zenoh.Sample) -> None:
@@ -174,7 +181,7 @@ class Site:
             self._lockstep.on_grant(sample.payload.to_bytes())
 
     def _on_start(self, sample: zenoh.Sample) -> None:
-        self._inbox.put(("s", sample.payload.to_bytes(), None))
+        self._inbox.put(("s", sample.payload.to_bytes(), None, time.time_ns()))
 
     # -- helpers ----------------------------------------------------------------------------
 
@@ -187,7 +194,7 @@ class Site:
         else:
             pub.put(payload)
 
-    def _next(self, timeout_s: float, waiting_for: str) -> tuple[str, bytes, bytes | None]:
+    def _next(self, timeout_s: float, waiting_for: str) -> tuple[str, bytes, bytes | None, int]:
         """The next inbound item; a stop request or a silent peer ends the run."""
         deadline = time.monotonic() + timeout_s
         while True:
@@ -396,12 +403,12 @@ class Site:
             start_pub.put(encode(Start(epoch, self.cfg.run.dt_ns, n_ticks)))
             return epoch - offset
         while True:
-            kind, payload, _ = self._next(self.opts.peer_timeout_s, "the master's start")
+            kind, payload, att, arrived = self._next(self.opts.peer_timeout_s, "the master's start")
             if kind == "s":
                 start = decode(payload, Start)
                 break
             if kind == "d":
-                self.core.receive(payload, time.time_ns(), _)
+                self.core.receive(payload, arrived, att)
         local = start.epoch_ns - offset
         now = time.monotonic_ns()
         if not now <= local <= now + 10 * lead_ns:
@@ -435,14 +442,13 @@ class Site:
                 raise _Stopped
             begin = pacer.wait(k)
             self._publish_state(out_pub, wall())
-            now = wall()
             while True:
                 try:
-                    kind, payload, att = inbox.get_nowait()
+                    kind, payload, att, arrived = inbox.get_nowait()
                 except queue.Empty:
                     break
                 if kind == "d":
-                    core.receive(payload, now, att)
+                    core.receive(payload, arrived, att)
                     self.received += 1
             core.step()
             timing.record(begin, clock())
