@@ -416,8 +416,8 @@ def process_cpu_ticks(pid: int, *, reaped_children: bool = False) -> int:
     return ticks
 
 
-def _proc_table() -> dict[int, tuple[int, int, int, str]]:
-    """Every process: pid -> (ppid, start time, utime+stime+cutime+cstime [ticks], name)."""
+def _proc_table() -> dict[int, tuple[int, int, int, int, str]]:
+    """Every process: pid -> (ppid, start time, utime+stime, cutime+cstime [ticks], name)."""
     out = {}
     for p in Path("/proc").iterdir():
         if not p.name.isdigit():
@@ -426,18 +426,20 @@ def _proc_table() -> dict[int, tuple[int, int, int, str]]:
             stat = (p / "stat").read_text()
             name = stat[stat.index("(") + 1 : stat.rindex(")")]
             f = stat[stat.rindex(")") + 2 :].split()
-            ticks = int(f[11]) + int(f[12]) + int(f[13]) + int(f[14])
-            out[int(p.name)] = (int(f[1]), int(f[19]), ticks, name)
+            own, reaped = int(f[11]) + int(f[12]), int(f[13]) + int(f[14])
+            out[int(p.name)] = (int(f[1]), int(f[19]), own, reaped, name)
     return out
 
 
 class CpuSampler:
     """CPU time used during a measurement by our own processes and by everybody else's.
 
-    Per-process accounting (/proc/PID/stat, with the children each process has reaped), not
-    /proc/stat: on this tickless VM the machine-wide counters miss much of the short 1 kHz
-    bursts. Others = every process outside this one's tree, alive at the end (a job that
-    started and ended in between counts only through a parent that is still alive).
+    Per-process accounting (/proc/PID/stat), not /proc/stat: on this tickless VM the
+    machine-wide counters miss much of the short 1 kHz bursts. Ours = this process, its live
+    descendants and the children it reaped meanwhile; others = utime + stime of every other
+    process alive at the end (a job that started and ended in between is missed, so this is
+    a lower bound; reaped-children times are left out for others, since a parent reaping a
+    long job would count all of that job's past).
     /proc/stat is still sampled every period_s for a busy-% time series (a hint).
     """
 
@@ -446,8 +448,8 @@ class CpuSampler:
         self.children = children
         self.samples: list[tuple[int, list[int]]] = []
         self._t0 = self._t1 = 0
-        self._procs0: dict[int, tuple[int, int, int, str]] = {}
-        self._procs1: dict[int, tuple[int, int, int, str]] = {}
+        self._procs0: dict[int, tuple[int, int, int, int, str]] = {}
+        self._procs1: dict[int, tuple[int, int, int, int, str]] = {}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
 
@@ -491,13 +493,15 @@ class CpuSampler:
         wall_s = max((self._t1 - self._t0) / 1e9, 1e-9)
         ours = others = 0.0
         busy: list[tuple[str, float]] = []
-        for pid, (_ppid, start, ticks, name) in end.items():
+        for pid, (_ppid, start, ticks, reaped, name) in end.items():
             before = self._procs0.get(pid)
-            delta = ticks - before[2] if before is not None and before[1] == start else ticks
+            same = before is not None and before[1] == start
+            delta = ticks - before[2] if same and before is not None else ticks
+            if pid == me:
+                delta += reaped - (before[3] if same and before is not None else 0)
             pct = 100.0 * delta / hz / wall_s
             if pid in own:
-                # our own tree: this process and every live descendant (reaped ones are in
-                # their parents' cutime)
+                # our own tree: this process, its reaped children and every live descendant
                 ours += pct
             else:
                 others += pct

@@ -1,7 +1,7 @@
 """Timing of whole runs: realtime deadline misses and stalls (and their cause), lockstep speed.
 
     python benchmarks/run_timing.py [--parts realtime,loops,lockstep] [--duration 20]
-                                    [--loop-seconds 5] [--keep DIR] [--json FILE]
+                                    [--loop-seconds 4] [--keep DIR] [--json FILE]
 
 realtime: `python -m common.cli run --clock realtime --duration 20 --quiet --no-figures`;
     prints per site the deadline-miss rate (target < 0.1 %), period jitter (p99 target
@@ -9,22 +9,28 @@ realtime: `python -m common.cli run --clock realtime --duration 20 --quiet --no-
     stall from the outside, without touching the sites' code: a `sitecustomize.py` put on
     PYTHONPATH for the run records, inside each process, every garbage collection
     (`gc.callbacks`: start, duration, generation) and every trace flush
-    (`Site._flush_trace`); while the run goes, this script samples the main thread's
-    `/proc/PID/task/PID/schedstat` of each site (time runnable but waiting for a CPU) and
+    (`Site._flush_trace`); while the run goes, this script samples the threads'
+    `/proc/PID/task/TID/schedstat` of each site (time runnable but waiting for a CPU) and
     the machine's `/proc/stat`. Each stall (a run of ticks that woke > 5 ms late) is matched
-    with what overlapped the gap before its first late tick: a flush, a GC pass, run-queue
+    with what overlapped the window before its first late tick: a flush, a GC pass, run-queue
     wait (preempted: the CPUs were busy elsewhere), and whether the other site stalled at
-    the same moment (a machine-wide cause).
+    the same moment (a machine-wide cause). Then the same run again with each site's main
+    thread put in SCHED_FIFO (by this script, from outside, as soon as the process appears;
+    needs root) to test the preemption explanation: if the stalls go, preemption was it.
 loops: stand-alone 1 kHz loops, each a fresh process for a few seconds, that run the
-    master site's realtime tick exactly as `Site._run_realtime` does (Pacer, outgoing,
-    receive, step, flush every 1000 ticks) with one thing changed at a time: trace flush
-    on/off, a Zenoh session that publishes at 1 kHz to a peer process that publishes back
-    (callback → queue, as the site) on/off, `gc.disable()`, `gc.freeze()`.
+    master site's realtime tick as `Site._run_realtime` does (Pacer, outgoing, receive,
+    step, trace flush every SiteOptions.flush_every ticks) with one thing changed at a time
+    (see LOOP_VARIANTS): trace flush on/off, a Zenoh session publishing at 1 kHz to a peer
+    process that publishes back (callback → queue, as the site) on/off, `gc.disable()`,
+    `gc.freeze()`, flush period, spin time, SCHED_FIFO; each stall is classified the same
+    way (GC passes recorded in the loop, schedstat sampled from here).
 lockstep: `python -m common.cli run --clock lockstep --duration 20` wall time and real-time
-    factor (target >= 2x), once plain and once instrumented, where the instrumentation
-    times the Python work per tick in each process (the sites' Zenoh callbacks with their
-    step/receive/publish, the relay's tick arrival), so that the rest of the tick is
-    network round trip and wake-ups.
+    factor (target >= 2x); alternated with a prototype of the change recommended for it
+    (the relay sends each site one message per tick: the grant with the states inside,
+    patched in from outside by the same sitecustomize; its traces must equal the plain
+    run's); then once instrumented, to split the tick along its critical path: relay →
+    grant reaches the later site (down) → it steps and publishes (site) → the state reaches
+    the relay (up) → the relay forwards and grants (relay); one monotonic clock for all.
 """
 
 from __future__ import annotations
@@ -60,6 +66,8 @@ from _common import (
 )
 
 STALL_MS = 5.0
+# real-time priority of the SCHED_FIFO experiments (1..99; the kernel's threads use 50+)
+FIFO_PRIORITY = 10
 TARGET_MISS_RATE = 0.001
 TARGET_JITTER_P99_US = 500.0
 TARGET_RTF = 2.0
@@ -72,13 +80,22 @@ LOOP_VARIANTS = (
     "site",
     "site+gc.disable",
     "site+gc.freeze",
-    "site+flush1000",
-    "site+flush1000+numpy.ma",
     "site+spin100",
+    "site+fifo",
 )
 # flush: every SiteOptions.flush_every ticks, as the site; flushN: every N ticks instead;
-# spinN: the Pacer spins the last N µs before each deadline (default 300, as the site)
-LOOP_MODIFIERS = ("zenoh", "flush", "flushN", "spinN", "gc.disable", "gc.freeze", "numpy.ma")
+# spinN: the Pacer spins the last N µs before each deadline (default 300, as the site);
+# fifo: the loop's thread runs SCHED_FIFO (real-time priority 10)
+LOOP_MODIFIERS = (
+    "zenoh",
+    "flush",
+    "flushN",
+    "spinN",
+    "gc.disable",
+    "gc.freeze",
+    "numpy.ma",
+    "fifo",
+)
 
 
 def loop_modifiers(variant: str) -> set[str]:
@@ -86,9 +103,7 @@ def loop_modifiers(variant: str) -> set[str]:
     base, *mods = variant.split("+")
     if base not in ("core", "site"):
         raise SystemExit(f"loop variant {variant!r} must start with core or site")
-    bad = {
-        m for m in mods if m not in LOOP_MODIFIERS and not re.fullmatch(r"(flush|spin)\d+", m)
-    }
+    bad = {m for m in mods if m not in LOOP_MODIFIERS and not re.fullmatch(r"(flush|spin)\d+", m)}
     if bad:
         raise SystemExit(f"loop variant {variant!r}: unknown {sorted(bad)}; use {LOOP_MODIFIERS}")
     out = set(mods) | ({"zenoh", "flush"} if base == "site" else set())
@@ -251,7 +266,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="comma list of realtime, loops, lockstep (default: %(default)s)",
     )
     p.add_argument("--duration", type=float, default=20.0, help="simulated seconds per run")
-    p.add_argument("--loop-seconds", type=float, default=5.0, help="seconds per loop variant")
+    p.add_argument("--loop-seconds", type=float, default=4.0, help="seconds per loop variant")
     p.add_argument(
         "--loop-variants",
         default=",".join(LOOP_VARIANTS),
@@ -262,6 +277,11 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=1,
         help="lockstep: pairs of (plain, prototype) runs, alternated (default: %(default)s)",
+    )
+    p.add_argument(
+        "--no-fifo-run",
+        action="store_true",
+        help="realtime: skip the second run with the sites' main threads in SCHED_FIFO",
     )
     p.add_argument("--keep", metavar="DIR", help="keep the runs' outputs in DIR")
     p.add_argument("--json", metavar="FILE", help="also write every figure as JSON here")
@@ -330,9 +350,16 @@ class SchedSampler:
     }
 
     def __init__(
-        self, parent_pid: int | None, period_s: float = 0.005, pids: dict[str, int] | None = None
+        self,
+        parent_pid: int | None,
+        period_s: float = 0.005,
+        pids: dict[str, int] | None = None,
+        fifo: tuple[str, ...] = (),
     ) -> None:
         self.parent = parent_pid
+        # roles whose main thread this sampler puts in SCHED_FIFO as soon as it finds them
+        self.fifo = fifo
+        self.fifo_result: dict[str, str] = {}
         self.period_s = period_s
         self.pids: dict[str, int] = dict(pids or {})
         self.tids: dict[str, list[int]] = {}
@@ -358,6 +385,14 @@ class SchedSampler:
                     if role:
                         self.pids[role] = int(p.name)
                         self.series[role] = tuple(array("q") for _ in range(5))
+                        if role in self.fifo:
+                            try:
+                                os.sched_setscheduler(
+                                    int(p.name), os.SCHED_FIFO, os.sched_param(FIFO_PRIORITY)
+                                )
+                                self.fifo_result[role] = "SCHED_FIFO"
+                            except OSError as exc:
+                                self.fifo_result[role] = f"failed ({exc.strerror})"
 
     def _refresh_tids(self) -> None:
         for role, pid in self.pids.items():
@@ -441,6 +476,7 @@ def run_cli(
     instrument: Path | None,
     calls: bool,
     bundle: bool = False,
+    fifo: bool = False,
 ) -> CliRun:
     """One `python -m common.cli run` (its own session, ended in `finally`), optionally with
     the instrumentation on its PYTHONPATH (`calls`: time the lockstep calls too; `bundle`:
@@ -466,7 +502,11 @@ def run_cli(
     with Children() as children:
         t0 = time.monotonic_ns()
         child = children.start(f"run {clock}", cmd, env=env)
-        sampler = SchedSampler(child.popen.pid) if clock == "realtime" else None
+        sampler = (
+            SchedSampler(child.popen.pid, fifo=("master", "slave") if fifo else ())
+            if clock == "realtime"
+            else None
+        )
         with sampler if sampler is not None else contextlib.nullcontext():
             code = child.popen.wait(duration * 5 + 120)
         t1 = time.monotonic_ns()
@@ -477,6 +517,31 @@ def run_cli(
 
 
 # --------------------------------------------------------------------------- realtime
+
+
+def print_site_table(metrics: dict[str, Any]) -> None:
+    """Per site: miss rate, period jitter, wake-up lateness, work, stalls; and the targets."""
+    print(
+        f"{'site':<7}{'miss rate':>10}{'jitter p50/p99/max µs':>26}{'late p50/p99/max µs':>26}"
+        f"{'work p50/p99 µs':>17}{'stalls':>7}"
+    )
+    for role in ("master", "slave"):
+        t = metrics["timing"]["sites"][role]
+        j, w, wk = t["period_jitter_us"], t["wake_lateness_us"], t["work_us"]
+        print(
+            f"{role:<7}{100 * t['deadline_miss_rate']:>9.3f}%"
+            f"{j['p50']:>9.0f}{j['p99']:>8.0f}{j['max']:>9.0f}"
+            f"{w['p50']:>9.0f}{w['p99']:>8.0f}{w['max']:>9.0f}"
+            f"{wk['p50']:>9.0f}{wk['p99']:>8.0f}{t['stall_count']:>7}"
+        )
+    for role in ("master", "slave"):
+        t = metrics["timing"]["sites"][role]
+        ok_m = t["deadline_miss_rate"] < TARGET_MISS_RATE
+        ok_j = t["period_jitter_us"]["p99"] < TARGET_JITTER_P99_US
+        print(
+            f"  {role}: miss rate target < 0.1 % {'met' if ok_m else 'NOT met'}; "
+            f"jitter p99 target < 500 µs {'met' if ok_j else 'NOT met'}"
+        )
 
 
 def part_realtime(args: argparse.Namespace, work: Path, out: dict[str, Any]) -> None:
@@ -497,28 +562,10 @@ def part_realtime(args: argparse.Namespace, work: Path, out: dict[str, Any]) -> 
     res: dict[str, Any] = {"wall_s": wall, "cpu": cpu.report(), "sites": {}}
     timings = {r: load_timing(run_dir / r / f"{r}_timing.parquet") for r in ("master", "slave")}
     runs = {r: stall_runs(timings[r]) for r in timings}
-    print(
-        f"{'site':<7}{'miss rate':>10}{'jitter p50/p99/max µs':>26}{'late p50/p99/max µs':>26}"
-        f"{'work p50/p99 µs':>17}{'stalls':>7}"
-    )
+    print_site_table(metrics)
     for role in ("master", "slave"):
         t = metrics["timing"]["sites"][role]
-        j, w, wk = t["period_jitter_us"], t["wake_lateness_us"], t["work_us"]
-        print(
-            f"{role:<7}{100 * t['deadline_miss_rate']:>9.3f}%"
-            f"{j['p50']:>9.0f}{j['p99']:>8.0f}{j['max']:>9.0f}"
-            f"{w['p50']:>9.0f}{w['p99']:>8.0f}{w['max']:>9.0f}"
-            f"{wk['p50']:>9.0f}{wk['p99']:>8.0f}{t['stall_count']:>7}"
-        )
         res["sites"][role] = {k: t[k] for k in t if k != "stalls"} | {"stalls": t["stalls"]}
-    for role in ("master", "slave"):
-        t = metrics["timing"]["sites"][role]
-        ok_m = t["deadline_miss_rate"] < TARGET_MISS_RATE
-        ok_j = t["period_jitter_us"]["p99"] < TARGET_JITTER_P99_US
-        print(
-            f"  {role}: miss rate target < 0.1 % {'met' if ok_m else 'NOT met'}; "
-            f"jitter p99 target < 500 µs {'met' if ok_j else 'NOT met'}"
-        )
     print()
     print(
         f"stalls (runs of ticks woken > {STALL_MS:g} ms late). Window: from the start of the "
@@ -631,6 +678,32 @@ def part_realtime(args: argparse.Namespace, work: Path, out: dict[str, Any]) -> 
         rd = np.asarray(relay_gc["dur"]) / 1e6
         print(f"  netem: GC {len(rg)} passes, max {rd.max() if rd.size else 0:.2f} ms")
     out["realtime"] = res
+    if args.no_fifo_run:
+        return
+    print()
+    print(
+        "== the same run, each site's main thread put in SCHED_FIFO (priority "
+        f"{FIFO_PRIORITY}) by this script as soon as the process appears"
+    )
+    fifo_dir = work / "realtime-fifo"
+    with CpuSampler() as cpu2:
+        run2 = run_cli(fifo_dir, "realtime", args.duration, None, calls=False, fifo=True)
+    result = run2.sched.fifo_result if run2.sched is not None else {}
+    m2 = json.loads((fifo_dir / "metrics.json").read_text())
+    print(f"wall {run2.wall_s:.1f} s (command); {cpu2.report()}; policy set: {result}")
+    print_site_table(m2)
+    for role in ("master", "slave"):
+        st = m2["timing"]["sites"][role]["stalls"]
+        print(
+            f"  {role} stalls: "
+            + (", ".join(f"{x['tick']}: {x['late_ms']:.1f} ms" for x in st) or "none")
+        )
+    out["realtime_fifo"] = {
+        "wall_s": run2.wall_s,
+        "cpu": cpu2.report(),
+        "policy": result,
+        "sites": {r: dict(m2["timing"]["sites"][r]) for r in ("master", "slave")},
+    }
 
 
 # --------------------------------------------------------------------------- loops
@@ -695,6 +768,10 @@ def loop_worker(args: argparse.Namespace) -> int:
             g_dur.append(time.monotonic_ns() - t0[0])
             g_gen.append(info["generation"])
 
+    if "fifo" in mods:
+        # the loop's thread (only it: Zenoh's threads keep their policy) in SCHED_FIFO, so
+        # that a wake-up preempts every normal task; needs root or CAP_SYS_NICE
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
     if "gc.disable" in mods:
         gc.disable()
     elif "gc.freeze" in mods:
@@ -711,6 +788,7 @@ def loop_worker(args: argparse.Namespace) -> int:
     f_start, f_dur = array("q"), array("q")
     clock, wall = time.monotonic_ns, time.time_ns
     boot = time.time_ns()
+    cpu0, wall0 = time.process_time(), time.perf_counter()
     for k in range(n):
         begin = pacer.wait(k)
         payload = core.outgoing(wall())
@@ -748,6 +826,7 @@ def loop_worker(args: argparse.Namespace) -> int:
             f_dur.append(clock() - f0)
         if session is not None and (k + 1) % 100 == 0:
             status_pub.put(b"\x80")
+    cpu_pct = 100.0 * (time.process_time() - cpu0) / (time.perf_counter() - wall0)
     gc.callbacks.remove(on_gc)
     summary = timing.summary()
     a = timing.arrays()
@@ -783,6 +862,8 @@ def loop_worker(args: argparse.Namespace) -> int:
         },
         "flush_ms": [float(x / 1e6) for x in fd],
         "received": core.inbox.arrived,
+        # CPU the loop's process used while it ran (all its threads) [% of one core]
+        "cpu_pct": cpu_pct,
     }
     print("loop-result " + json.dumps(result), flush=True)
     if session is not None:
@@ -906,7 +987,6 @@ def part_loops(args: argparse.Namespace, out: dict[str, Any]) -> None:
             x["cause"] = classify(x["excess_ms"], x["flush_ms"], x["gc_ms"], sc)
         r["cpu"] = cpu.report()
         usage = cpu.usage()
-        loop_pct = 100.0 * process_cpu_ticks(loop.popen.pid, reaped_children=False)
         res[v] = r
         sm = r["summary"]
         gc_txt = " ".join(
@@ -919,7 +999,7 @@ def part_loops(args: argparse.Namespace, out: dict[str, Any]) -> None:
             f"{v:<24}{100 * sm['deadline_miss_rate']:>7.3f}{sm['period_jitter_us']['p99']:>8.0f}"
             f"{sm['wake_lateness_us']['max'] / 1e3:>9.1f}"
             f"{sm['work_us']['p50']:>7.0f}/{sm['work_us']['p99']:<5.0f}{sm['stall_count']:>7}"
-            f"{gc_txt:>24}{ftxt:>17}{others.group(1) if others else '?':>9}"
+            f"{gc_txt:>24}{ftxt:>17}{r['cpu_pct']:>7.0f}{usage['others_pct']:>9.0f}"
         )
         if r["stalls"]:
             print(
@@ -928,8 +1008,8 @@ def part_loops(args: argparse.Namespace, out: dict[str, Any]) -> None:
             )
     print(
         "  miss % = deadline-miss rate; jit p99 = period jitter p99 [µs]; late max [ms]; work "
-        "[µs]; GC passes per generation 0/1/2; others % = CPU other jobs used meanwhile (of "
-        "one core)"
+        "[µs]; GC passes per generation 0/1/2 (max pause); loop % = CPU of the loop's process; "
+        "others % = CPU of every other job meanwhile (both in % of one core)"
     )
     out["loops"] = res
 

@@ -35,10 +35,6 @@ class Pacer:
         self._clock = clock
         self._sleep = sleep
 
-    def deadline_ns(self, k: int) -> int:
-        """When tick k is due."""
-        return self.start_ns + k * self.period_ns
-
     def wait(self, k: int) -> int:
         """Block until tick k is due; return the clock reading at wake-up."""
         deadline = self.start_ns + k * self.period_ns

@@ -23,7 +23,6 @@ from common.transport import READY_PREFIX
 
 log = logging.getLogger(__name__)
 
-ROLES = ("netem", "master", "slave")
 MODULES = {"netem": "netem", "master": "master_site", "slave": "slave_site"}
 
 

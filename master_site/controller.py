@@ -138,6 +138,3 @@ class HjiRbfController:
                 norm1 += w * w
         return ControlOutput(tau1, tau2, u1, u2, ws1, ws2, math.sqrt(norm0 + norm1))
 
-    def weight_norm(self) -> float:
-        """Frobenius norm ‖Ŵ‖."""
-        return math.sqrt(sum(w * w for row in self.W for w in row))

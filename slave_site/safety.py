@@ -88,10 +88,6 @@ class Supervisor:
         """Shutdown: hold now, then stop once the hold has ramped the force down."""
         self._stop_requested = True
 
-    @property
-    def stopping(self) -> bool:
-        return self._stop_requested
-
     def finish(self, t: float) -> None:
         """The run is over: brake where the arm is."""
         self._go(t, STOPPED, "end of run", 0.0)
