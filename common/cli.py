@@ -89,7 +89,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from rich.console import Console
 
     from common.launcher import LaunchOptions, launch_run
-    from common.reproduce import print_network
+    from common.reproduce import print_control, print_network
 
     cfg = _with_network(resolve_config(args), args)
     opts = LaunchOptions(
@@ -101,11 +101,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
         show_status=not args.quiet,
         figures=not args.no_figures,
         rerun=args.rerun,
+        listen=args.listen,
+        announce=True,
     )
     if args.direct and (cfg.network.m2s or cfg.network.s2m):
         raise ConfigError("--direct runs without the relay: drop --m2s/--s2m (or network.*)")
     metrics = launch_run(cfg, opts, {"command": "run"})
     console = Console()
+    print_control(metrics, console)
     print_network(metrics, console)
     timing = metrics["timing"]
     miss = timing.get("deadline_miss_rate")
@@ -143,10 +146,16 @@ def _query(session: Any, key: str, payload: str | None, timeout_s: float) -> dic
 
 def _cmd_netem_set(args: argparse.Namespace) -> int:
     from common.protocol import Keys
+    from netem.spec import parse_netem
 
     request = {d: getattr(args, d) for d in ("m2s", "s2m") if getattr(args, d) is not None}
     if not request:
         raise ConfigError("netem set: give --m2s SPEC and/or --s2m SPEC")
+    for direction, text in request.items():
+        try:
+            parse_netem(text)  # a typo is reported before anything is sent
+        except ConfigError as exc:
+            raise ConfigError(f"--{direction}: {exc}") from None
     session = _zenoh_client(args)
     try:
         reply = _query(session, Keys(args.session).netem_config, json.dumps(request), args.timeout)
@@ -228,6 +237,28 @@ def _cmd_router(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_merge(args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    from common.merge import merge_run
+    from common.reproduce import print_control, print_network
+
+    out = Path(args.dir)
+    if not (out / "master").is_dir() or not (out / "slave").is_dir():
+        raise ConfigError(
+            f"merge: {out} needs the sites' folders master/ and slave/ (and netem/ if a relay "
+            "ran), as each process wrote them with --out"
+        )
+    metrics = merge_run(
+        out, wall_s=None, run_info={"command": "merge"}, figures=not args.no_figures
+    )
+    console = Console()
+    print_control(metrics, console)
+    print_network(metrics, console)
+    console.print(f"results in {out}/: metrics.json, traces.parquet, config.toml, figures/")
+    return 0
+
+
 def _cmd_keygen(args: argparse.Namespace) -> int:
     from common.auth import generate_key, write_key_file
 
@@ -301,8 +332,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="start master, relay and slave locally and gather their outputs",
         description="Start the three processes locally in one process group, show their "
         "status, stop them all on exit or Ctrl-C, and merge their outputs into --out.",
-        epilog='Example: telerehab run --m2s "delay 50ms 5ms distribution normal loss 2%%" '
-        '--s2m "delay 80ms" --duration 10',
+        epilog='Example: telerehab run --m2s "delay 50ms loss 2%" --s2m "delay 80ms" --duration 10',
     )
     add_config_args(p)
     p.add_argument("--m2s", metavar="SPEC", help="master -> slave impairment (tc netem words)")
@@ -313,7 +343,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--out", default="out/run", metavar="DIR", help="output folder (default: %(default)s)"
     )
     p.add_argument(
-        "--session", default="run", metavar="NAME", help="session (default: %(default)s)"
+        "--session", default="default", metavar="NAME", help="session (default: %(default)s)"
+    )
+    p.add_argument(
+        "-l",
+        "--listen",
+        metavar="ENDPOINT",
+        help="where the relay listens, e.g. tcp/0.0.0.0:7447 (default: a free loopback port)",
     )
     p.add_argument("--key-file", metavar="FILE", help=f"session key (or ${ENV_KEY})")
     p.add_argument("--quiet", action="store_true", help="no live status table")
@@ -356,7 +392,7 @@ def build_parser() -> argparse.ArgumentParser:
     pn = nsub.add_parser(
         "set",
         help="change the impairment of a running relay",
-        epilog='Example: telerehab netem set -e tcp/127.0.0.1:7447 --m2s "delay 80ms loss 5%%"',
+        epilog='Example: telerehab netem set -e tcp/127.0.0.1:7447 --m2s "delay 80ms loss 5%"',
     )
     _add_endpoint_args(pn)
     pn.add_argument("--m2s", metavar="SPEC", help="new master -> slave impairment ('' for none)")
@@ -377,7 +413,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
     p.set_defaults(func=_cmd_router)
 
-    p = sub.add_parser("keygen", help="make a pre-shared session key for message authentication")
+    p = sub.add_parser(
+        "merge",
+        help="merge the outputs of processes run by hand (two hosts) into one run folder",
+        description="DIR holds master/, slave/ (and netem/) as the processes wrote them with "
+        "--out; writes metrics.json, traces.parquet and figures/ there.",
+    )
+    p.add_argument("dir", metavar="DIR")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.set_defaults(func=_cmd_merge)
+
+    p = sub.add_parser(
+        "keygen",
+        help="make a pre-shared session key for message authentication",
+        description="Print a new random 32-byte session key (64 hex digits), or write it to "
+        "a file readable only by you (--out). Give the same key to both sites.",
+    )
     p.add_argument("--out", metavar="FILE", help="write it to FILE (mode 600) instead of stdout")
     p.set_defaults(func=_cmd_keygen)
     return parser
@@ -394,6 +445,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return args.func(args)
     except TelerehabError as exc:
         print(f"telerehab: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        where = f": {exc.filename}" if exc.filename else ""
+        print(f"telerehab: error: {exc.strerror or exc}{where}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("telerehab: interrupted", file=sys.stderr)

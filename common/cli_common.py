@@ -8,7 +8,7 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from common.errors import TelerehabError
+from common.errors import Interrupted, TelerehabError
 from common.transport import ZenohOptions
 
 ENV_KEY = "TELEREHAB_KEY"
@@ -82,7 +82,11 @@ def add_run_args(p: argparse.ArgumentParser, *, site: bool) -> None:
         help="realtime: 1 kHz on the wall clock; lockstep: virtual time, tick by tick, "
         "deterministic (default: %(default)s)",
     )
-    p.add_argument("--out", metavar="DIR", help="write this process's traces and metrics here")
+    p.add_argument(
+        "--out",
+        metavar="DIR",
+        help="write this process's traces and metrics here (default: out/SESSION/ROLE)",
+    )
     p.add_argument(
         "--peer-timeout",
         type=float,
@@ -127,6 +131,7 @@ def zenoh_options(args: argparse.Namespace, default_mode: str) -> ZenohOptions:
         connect=tuple(args.connect),
         low_latency=not args.no_low_latency,
         config_file=args.zenoh_config,
+        connect_timeout_s=getattr(args, "peer_timeout", 30.0),
     )
 
 
@@ -165,8 +170,15 @@ def run_process_main(
     try:
         run = build(args)
         run()
+    except Interrupted as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return 130
     except TelerehabError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"{prog}: error: {exc.strerror or exc}: {exc.filename or ''}".rstrip(": "),
+              file=sys.stderr)  # fmt: skip
         return 2
     except KeyboardInterrupt:
         return 130

@@ -18,6 +18,14 @@ from common.errors import ConfigError
 Pair = tuple[float, float]
 
 
+def _read_text(path: str) -> str:
+    """Files a netem `trace` names, read while the config is validated."""
+    try:
+        return Path(path).read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"cannot read '{path}': {exc.strerror}") from exc
+
+
 def _positive(section: str, name: str, value: float) -> None:
     if not (value > 0 and math.isfinite(value)):
         raise ConfigError(f"{section}.{name} must be a finite number > 0, got {value!r}")
@@ -383,6 +391,15 @@ class NetworkConfig:
     m2s: str = ""
     # slave -> master
     s2m: str = ""
+
+    def __post_init__(self) -> None:
+        from netem.spec import parse_netem
+
+        for name in ("m2s", "s2m"):
+            try:
+                parse_netem(getattr(self, name), read_file=_read_text)
+            except ConfigError as exc:
+                raise ConfigError(f"network.{name}: {exc}") from None
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from common.config import Config
+from common.errors import ConfigError
 from common.metrics import compute_metrics, link_metrics, percentiles_ms
 from common.plant import Arm
 from master_site.core import MasterCore
@@ -30,7 +31,11 @@ def load_trajectory(cfg: Config) -> Trajectory:
     """The configured trajectory; reads the CSV file when the config names one."""
     csv_text = ""
     if cfg.trajectory.kind == "csv":
-        csv_text = Path(cfg.trajectory.csv_path).read_text(encoding="utf-8")
+        path = Path(cfg.trajectory.csv_path)
+        try:
+            csv_text = path.read_text(encoding="utf-8")
+        except OSError as exc:
+            raise ConfigError(f"trajectory.csv_path: cannot read '{path}': {exc.strerror}") from exc
     return make_trajectory(cfg.trajectory, Arm.from_config(cfg.arm), cfg.arm.elbow, csv_text)
 
 

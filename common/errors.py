@@ -28,5 +28,9 @@ class AuthError(ProtocolError):
     """A wire message failed authentication (missing, malformed or wrong MAC, or a replay)."""
 
 
+class Interrupted(TelerehabError):
+    """A stop was asked for (Ctrl-C, SIGTERM) while a process was still waiting to start."""
+
+
 class TransportError(TelerehabError):
     """The Zenoh transport failed: a peer never appeared, or a lockstep partner went silent."""

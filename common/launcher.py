@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -19,6 +20,7 @@ from typing import IO, Any, Literal
 from common.config import Config, config_to_toml
 from common.errors import TelerehabError, TransportError
 from common.merge import merge_run
+from common.protocol import Keys
 from common.transport import READY_PREFIX
 
 log = logging.getLogger(__name__)
@@ -55,6 +57,10 @@ class LaunchOptions:
     rerun: str = "save"
     # shared by the processes; derived from the session and the start time when empty
     run_id: str = ""
+    # the endpoint the relay (or, direct, the slave) listens on; a free loopback port if None
+    listen: str | None = None
+    # say where to reach the run (endpoint, netem commands) when it starts
+    announce: bool = False
 
 
 @dataclass
@@ -85,12 +91,12 @@ class Launch:
     """The three processes of one local run."""
 
     def __init__(self, cfg: Config, opts: LaunchOptions) -> None:
+        Keys(opts.session)  # a bad session name fails here, in one line
         self.cfg = cfg
         self.opts = opts
         self.procs: dict[str, Proc] = {}
         self.pgid: int | None = None
-        self.port = free_port()
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.endpoint = opts.listen or f"tcp/127.0.0.1:{free_port()}"
         self.run_id = opts.run_id or f"{opts.session}-{time.strftime('%Y%m%dT%H%M%S')}"
         from common.viz import parse_rerun_spec
 
@@ -114,13 +120,26 @@ class Launch:
         if o.key_file and role != "netem":
             cmd += ["--key-file", o.key_file]
         if self.rerun.enabled:
-            cmd += ["--rerun", str(self.rerun.for_child()), "--run-id", self.run_id]
+            cmd += [f"--rerun={self.rerun.for_child()}", f"--run-id={self.run_id}"]
         return cmd + o.extra_args.get(role, [])
+
+    def clear_outputs(self) -> None:
+        """Remove what an earlier run left in --out (only the files a run writes)."""
+        out = self.opts.out_dir
+        for role in ("master", "slave", "netem"):
+            shutil.rmtree(out / role, ignore_errors=True)
+            (out / f"{role}.log").unlink(missing_ok=True)
+            for part in out.glob(f"run.{role}.rrd"):
+                part.unlink(missing_ok=True)
+        for name in ("metrics.json", "traces.parquet", "run.rrd", "run.rbl", "config.toml"):
+            (out / name).unlink(missing_ok=True)
+        shutil.rmtree(out / "figures", ignore_errors=True)
 
     def start(self) -> None:
         """Start every process in one process group and wait for each readiness line."""
         o = self.opts
         o.out_dir.mkdir(parents=True, exist_ok=True)
+        self.clear_outputs()
         (o.out_dir / "config.toml").write_text(config_to_toml(self.cfg), encoding="utf-8")
         if self.rerun.mode in ("spawn", "serve"):
             # the launcher hosts the viewer (or the server); the processes connect to it
@@ -138,6 +157,14 @@ class Launch:
         for role in others:
             self._spawn(role)
         self._wait_ready(others)
+        if o.announce:
+            print(f"session {o.session} on {self.endpoint}", flush=True)
+            if not o.direct:
+                where = f"--session {o.session} -e {self.endpoint}"
+                print(f"  telerehab netem stats {where} --watch 1", flush=True)
+                print(f'  telerehab netem set {where} --m2s "delay 50ms"', flush=True)
+            if self.viewer is not None and self.viewer.server_url:
+                print(f"  rerun --connect {self.viewer.server_url}", flush=True)
 
     def _spawn(self, role: str) -> None:
         o = self.opts

@@ -128,9 +128,16 @@ def coupling_metrics(m: Columns, s: Columns, dt: float, mode: str) -> dict[str, 
     first_bad = np.flatnonzero(bad)
     finite_energy = energy[np.isfinite(energy)]
     injected = float(max(0.0, -finite_energy.min())) if finite_energy.size else None
+    if injected is not None and injected < 1e-9:
+        injected = 0.0  # round-off of a passive channel, not energy
+    if mode == "off":
+        # one-way: nothing is reflected, the link is not a two-port; its "energy" means nothing
+        injected = None
     return {
         "mode": mode,
-        "channel_energy_final_J": float(energy[-1]) if n and np.isfinite(energy[-1]) else None,
+        "channel_energy_final_J": (
+            float(energy[-1]) if n and np.isfinite(energy[-1]) and mode != "off" else None
+        ),
         "channel_energy_injected_J": injected,
         "force_tracking_rms_N": ([_rms(fr_x - fe_x), _rms(fr_y - fe_y)] if mode != "off" else None),
         "stable": not bool(first_bad.size),
@@ -168,6 +175,9 @@ def link_metrics(
         "sent": sent,
         "delivered": receiver["arrived"],
         "accepted": receiver["accepted"],
+        # everything sent that the receiver never saw: netem losses, samples still in
+        # flight at the end, and (realtime) what arrived after the receiver had stopped
+        "not_received": sent - receiver["arrived"],
         "dropped": None,
         "latency_ms": latency_ms,
         "rejected": receiver["rejected"],

@@ -58,15 +58,49 @@ def save_inproc_recording(result: Any, out_dir: Path, rerun: str) -> Path | None
     return spec.path
 
 
+def print_control(metrics: dict[str, Any], console: Console) -> None:
+    """What a researcher wants first from any run: tracking, force, Ĥ, safety, coupling."""
+    m, s, c = metrics["master"], metrics["slave"], metrics["coupling"]
+
+    def pair(values: list[float] | None, spec: str) -> str:
+        return "n/a" if values is None else ", ".join(format(v, spec) for v in values)
+
+    ticks = s["safety"]["ticks"]
+    total = sum(ticks.values()) or 1
+    table = Table(title="control")
+    table.add_column("quantity")
+    table.add_column("value", justify="right")
+    table.add_row("master tracking RMS, t >= T/2 [rad]", pair(m["tracking_rms_tail_rad"], ".2e"))
+    table.add_row("peak contact force [N]", f"{s['peak_contact_force_norm_N']:.1f}")
+    table.add_row(
+        "Ĥ at the end [kg] (H = {})".format(pair(s["H_true"], "g")), pair(s["H_hat_final"], ".3f")
+    )
+    table.add_row(
+        "safety: RUN / DEGRADED / HOLD [% of ticks]",
+        " / ".join(f"{100 * ticks[k] / total:.1f}" for k in ("RUN", "DEGRADED", "HOLD")),
+    )
+    if c["mode"] != "off":
+        energy = c["channel_energy_injected_J"]
+        table.add_row(
+            f"coupling {c['mode']}: energy injected by the channel [J]",
+            "-" if energy is None else f"{energy:.3g}",
+        )
+        table.add_row("stable", "yes" if c["stable"] else f"no, from t = {c['unstable_from_s']} s")
+    console.print(table)
+
+
 def print_network(metrics: dict[str, Any], console: Console) -> None:
     """Per direction: sent, delivered, dropped, rejected, latency."""
     table = Table(title="network")
-    for col in ("direction", "sent", "delivered", "dropped", "rejected", "p50 ms", "p99 ms"):
+    for col in (
+        "direction", "sent", "delivered", "dropped", "late/reordered", "other rejected",
+        "p50 ms", "p99 ms",
+    ):  # fmt: skip
         table.add_column(col, justify="right")
     for d in ("m2s", "s2m"):
         link = metrics["network"].get(d)
         if link is None:
-            table.add_row(d, "-", "-", "-", "-", "-", "-")
+            table.add_row(d, "-", "-", "-", "-", "-", "-", "-")
             continue
         lat = link["latency_ms"]
         fmt = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
@@ -75,7 +109,8 @@ def print_network(metrics: dict[str, Any], console: Console) -> None:
             str(link["sent"]),
             str(link["delivered"]),
             str(link["dropped"]),
-            str(sum(link["rejected"].values())),
+            str(link["rejected"].get("stale", 0)),
+            str(sum(v for k, v in link["rejected"].items() if k != "stale")),
             fmt(lat["p50"]),
             fmt(lat["p99"]),
         )
@@ -100,8 +135,11 @@ def print_summary(metrics: dict[str, Any], out_dir: Path, console: Console | Non
         f"{how}: wall {timing['wall_s']:.2f} s" + (f", {rtf:.1f}x real time" if rtf else "")
     )
     recording = metrics["run"].get("recording")
+    files = ["metrics.json", "traces.parquet", "config.toml"]
+    if metrics.get("files", {}).get("figures"):
+        files.append("figures/")
     console.print(
-        f"results in {out_dir}/: metrics.json, traces.parquet, figures/"
+        f"results in {out_dir}/: {', '.join(files)}"
         + (f", run.rrd (open it with: rerun {recording})" if recording else "")
     )
 
@@ -120,6 +158,8 @@ def reproduce(
 ) -> dict[str, Any]:
     """Run the experiment, write the output folder, print the checks; return the metrics."""
     info = {"command": "reproduce"}
+    # the ablation compares with the RBF term off: meaningless when it is off already
+    ablation = ablation and cfg.master.rbf_enabled
     if transport == "inproc":
         result = run_inproc(cfg)
         metrics = result.metrics(info)

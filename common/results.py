@@ -30,6 +30,11 @@ def write_outputs(
 ) -> dict[str, Any]:
     """Write metrics.json, the merged traces.parquet and (optionally) Figures 3-11."""
     out_dir.mkdir(parents=True, exist_ok=True)
+    from common.config import config_from_dict, config_to_toml
+
+    (out_dir / "config.toml").write_text(
+        config_to_toml(config_from_dict(metrics["config"])), encoding="utf-8"
+    )
     table = merge_site_tables(master, slave)
     pq.write_table(table, out_dir / TRACES_FILE, compression="zstd")
     written: dict[str, Any] = {"traces": str(out_dir / TRACES_FILE)}

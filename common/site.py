@@ -155,6 +155,7 @@ class Site:
         self._viz: Any = None
         self._viz_cursor = 0
         self._viz_events = 0
+        self._warned = False
         self._wall_offset_ns = time.time_ns() - time.monotonic_ns()
 
     # -- Zenoh callbacks (Zenoh threads) -----------------------------------------------------
@@ -208,7 +209,32 @@ class Site:
                         f"{self.role}: {waiting_for} did not come within {timeout_s:g} s"
                     ) from None
 
+    def _warn_rejections(self) -> None:
+        """Say it once when nearly everything the peer sends is rejected for one reason:
+        a wrong key or a missing one is otherwise silent (every sample just dropped)."""
+        inbox = self.core.inbox
+        if self._warned or inbox.arrived < 100 or inbox.accepted * 10 > inbox.arrived:
+            return
+        reason, count = max(inbox.drops.items(), key=lambda kv: kv[1], default=("", 0))
+        hints = {
+            "auth_bad_mac": "the two sites hold different session keys",
+            "auth_missing": f"the {self.peer} does not sign its samples (give it the same key)",
+            "auth_replay": "someone replays old samples",
+            "too_old": "the clocks of the two hosts differ by more than safety.max_sample_age_s",
+        }
+        log.warning(
+            "%s: %d of %d samples from the %s rejected as %s: %s",
+            self.role,
+            count,
+            inbox.arrived,
+            self.peer,
+            reason,
+            hints.get(reason, "see network.*.rejected in metrics.json"),
+        )
+        self._warned = True
+
     def _publish_status(self, pub: zenoh.Publisher, **extra: Any) -> None:
+        self._warn_rejections()
         core = self.core
         status = {
             "v": 1,
@@ -288,6 +314,14 @@ class Site:
 
     def run(self) -> SiteReport:
         """Join the session, run every tick, write the outputs; returns the site report."""
+        try:
+            return self._run()
+        except BaseException:
+            if self.core.k == 0 and self._trace_file is not None:
+                self._trace_file.discard()  # nothing ran: leave no empty trace behind
+            raise
+
+    def _run(self) -> SiteReport:
         self._stop.install()
         opts = self.opts
         if opts.out_dir is not None:
@@ -330,11 +364,13 @@ class Site:
                     direct=opts.direct,
                     listen=",".join(opts.zenoh.listen) or "-",
                     connect=",".join(opts.zenoh.connect) or "-",
+                    out=str(opts.out_dir) if opts.out_dir else "-",
                 ),
                 flush=True,
             )
-            watch.wait(peers, opts.peer_timeout_s, f"{self.role} waiting for its peers")
-            wait_matching([out_pub], opts.peer_timeout_s, f"{self.role} state publisher")
+            stop = self._stop.event
+            watch.wait(peers, opts.peer_timeout_s, f"{self.role} waiting for its peers", stop)
+            wait_matching([out_pub], opts.peer_timeout_s, f"{self.role} state publisher", stop)
             log.info(
                 "%s: peers %s alive, %d ticks, clock %s", self.role, peers, n_ticks, opts.clock
             )
@@ -398,7 +434,9 @@ class Site:
         lead_ns = int(self.opts.start_lead_s * 1e9)
         offset = time.time_ns() - time.monotonic_ns()
         if start_pub is not None:
-            wait_matching([start_pub], self.opts.peer_timeout_s, "start announcement")
+            wait_matching(
+                [start_pub], self.opts.peer_timeout_s, "start announcement", self._stop.event
+            )
             epoch = time.time_ns() + lead_ns
             start_pub.put(encode(Start(epoch, self.cfg.run.dt_ns, n_ticks)))
             return epoch - offset
@@ -675,7 +713,7 @@ def site_main(role: Role, argv: list[str] | None = None) -> int:
             zenoh=zenoh_options(args, "auto"),
             clock=args.clock,
             direct=args.direct,
-            out_dir=Path(args.out) if args.out else None,
+            out_dir=Path(args.out) if args.out else Path("out") / args.session / role,
             peer_timeout_s=args.peer_timeout,
             key=session_key(args),
         )

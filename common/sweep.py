@@ -218,7 +218,7 @@ def _summary_row(
             "seed": cfg.run.seed,
             "tracking_rms_tail_rad": worst(m["tracking_rms_tail_rad"]),
             "master_slave_rms_m": worst(s["master_slave_rms_m"]),
-            "peak_contact_force_N": s["peak_contact_force_norm_N"],
+            "peak_contact_force_norm_N": s["peak_contact_force_norm_N"],
             "force_tracking_rms_N": worst(c["force_tracking_rms_N"]),
             "channel_energy_injected_J": c["channel_energy_injected_J"],
             "stable": c["stable"],

@@ -13,9 +13,9 @@ import numpy as np
 METRICS = (
     ("tracking_rms_tail_rad", "master tracking RMS, t >= T/2 [rad]", True),
     ("master_slave_rms_m", "master-slave RMS distance [m]", False),
-    ("peak_contact_force_N", "peak contact force [N]", True),
+    ("peak_contact_force_norm_N", "peak contact force [N]", True),
     ("force_tracking_rms_N", "force reflection error RMS [N]", True),
-    ("channel_energy_injected_J", "energy injected by the channel [J]", True),
+    ("channel_energy_injected_J", "energy injected by the channel [J]", False),
 )
 MODE_STYLE = {"off": ("tab:gray", "s"), "direct": ("tab:red", "o"), "wave": ("tab:blue", "^")}
 
@@ -111,7 +111,7 @@ def make_plots(rows: list[dict[str, Any]], out_dir: Path) -> list[Path]:
                 i, j = losses.index(_loss(r)), rtts.index(r["rtt_ms"])
                 cell = [x for x in group if _loss(x) == losses[i] and x["rtt_ms"] == rtts[j]]
                 grid[i, j] = np.mean([bool(x["stable"]) for x in cell])
-                force[i, j] = _median(_num(x["peak_contact_force_N"]) for x in cell)
+                force[i, j] = _median(_num(x["peak_contact_force_norm_N"]) for x in cell)
             fig = Figure(figsize=(9, 4), dpi=110)
             FigureCanvasAgg(fig)
             for k, (data, title, cmap) in enumerate(
@@ -148,7 +148,7 @@ def findings(rows: list[dict[str, Any]]) -> list[str]:
         stable_rtts = sorted({r["rtt_ms"] for r in group if r["stable"]})
         unstable_rtts = sorted({r["rtt_ms"] for r in group if not r["stable"]})
         energy = max((_num(r["channel_energy_injected_J"]) for r in group), default=math.nan)
-        force = max((_num(r["peak_contact_force_N"]) for r in group), default=math.nan)
+        force = max((_num(r["peak_contact_force_norm_N"]) for r in group), default=math.nan)
         if not unstable_rtts:
             out.append(
                 f"**{mode}**: stable in all {len(group)} runs up to {max(stable_rtts):g} ms round "

@@ -43,6 +43,12 @@ class TraceFile:
             self._batches.append(b)
         self._sink.flush()
 
+    def discard(self) -> None:
+        """Close and delete the stream (the run never started)."""
+        self._writer.close()
+        self._sink.close()
+        self.stem.with_suffix(".arrows").unlink(missing_ok=True)
+
     def finish(self) -> Path:
         """Close the stream and write the whole trace as Parquet; remove the stream."""
         self._writer.close()

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import json
 import logging
+import re
+import threading
 import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -17,7 +19,7 @@ from typing import Any
 
 import zenoh
 
-from common.errors import TransportError
+from common.errors import Interrupted, TransportError
 
 log = logging.getLogger(__name__)
 
@@ -62,27 +64,49 @@ def zenoh_config(opts: ZenohOptions) -> zenoh.Config:
         for path, value in opts.extra:
             conf.insert_json5(path, value)
     except zenoh.ZError as exc:
-        raise TransportError(f"bad Zenoh configuration: {exc}") from exc
+        raise TransportError(f"bad Zenoh configuration: {zenoh_message(exc)}") from exc
     return conf
 
 
+def zenoh_message(exc: BaseException) -> str:
+    """A Zenoh error without its Rust source location and debug wrapping."""
+    text = str(exc).split(" at /")[0].strip()
+    match = re.search(r'msg: "(.*?)"', text)
+    return match.group(1) if match else text
+
+
 def open_session(opts: ZenohOptions) -> zenoh.Session:
-    """Open a session; a bad endpoint or a port already in use is a clear TransportError."""
+    """Open a session; a bad endpoint, a port in use or a peer that never answers is a clear
+    TransportError."""
     try:
         return zenoh.open(zenoh_config(opts))
     except zenoh.ZError as exc:
-        raise TransportError(
-            f"cannot open a Zenoh session (listen {list(opts.listen)}, connect "
-            f"{list(opts.connect)}): {exc}"
-        ) from exc
+        reason = zenoh_message(exc)
+        hint = ""
+        if "Unable to connect" in reason or "Timeout" in reason:
+            hint = (
+                f" (nothing answered at {', '.join(opts.connect)} within "
+                f"{opts.connect_timeout_s:g} s: is the relay or the peer running?)"
+            )
+        elif "No peer specified" in reason:
+            hint = " (give -l/--listen or -e/--connect endpoints)"
+        raise TransportError(f"cannot open a Zenoh session: {reason}{hint}") from exc
 
 
-def wait_matching(publishers: Iterable[Any], timeout_s: float, what: str) -> None:
+def _check_stop(stop: threading.Event | None, what: str) -> None:
+    if stop is not None and stop.is_set():
+        raise Interrupted(f"{what}: stopped before the run began")
+
+
+def wait_matching(
+    publishers: Iterable[Any], timeout_s: float, what: str, stop: threading.Event | None = None
+) -> None:
     """Block until every publisher has a matching remote subscriber (Zenoh drops puts made
-    before that silently), or raise TransportError after timeout_s."""
+    before that silently), or raise TransportError after timeout_s (Interrupted on stop)."""
     pubs = list(publishers)
     deadline = time.monotonic() + timeout_s
     while not all(p.matching_status.matching for p in pubs):
+        _check_stop(stop, what)
         if time.monotonic() > deadline:
             missing = [str(p.key_expr) for p in pubs if not p.matching_status.matching]
             raise TransportError(f"{what}: nobody subscribed to {missing} within {timeout_s:g} s")
@@ -106,10 +130,14 @@ class PeerWatch:
     def alive(self, key: str) -> bool:
         return key in self._alive
 
-    def wait(self, keys: Sequence[str], timeout_s: float, what: str) -> None:
-        """Block until every key's token is alive, or raise TransportError."""
+    def wait(
+        self, keys: Sequence[str], timeout_s: float, what: str, stop: threading.Event | None = None
+    ) -> None:
+        """Block until every key's token is alive, or raise TransportError (Interrupted on
+        stop)."""
         deadline = time.monotonic() + timeout_s
         while not all(k in self._alive for k in keys):
+            _check_stop(stop, what)
             if time.monotonic() > deadline:
                 missing = [k for k in keys if k not in self._alive]
                 raise TransportError(

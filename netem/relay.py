@@ -307,9 +307,12 @@ class Relay:
                 flush=True,
             )
             sites = [self.keys.alive("master"), self.keys.alive("slave")]
-            watch.wait(sites, opts.peer_timeout_s, "netem waiting for both sites")
+            watch.wait(sites, opts.peer_timeout_s, "netem waiting for both sites", self.stop)
             wait_matching(
-                [*self._pubs.values(), *self._grants.values()], opts.peer_timeout_s, "netem"
+                [*self._pubs.values(), *self._grants.values()],
+                opts.peer_timeout_s,
+                "netem",
+                self.stop,
             )
             try:
                 if lockstep:
@@ -402,7 +405,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="The netem relay of a telerehab session: forwards master -> slave and "
         "slave -> master samples through a seeded impairment model with tc netem's vocabulary.",
         epilog='Example: telerehab-netem -l tcp/0.0.0.0:7447 --m2s "delay 50ms 5ms '
-        'distribution normal loss 2%%" --s2m "delay 80ms"',
+        'distribution normal loss 2%" --s2m "delay 80ms"',
     )
     add_config_args(p)
     p.add_argument("--m2s", metavar="SPEC", help="master -> slave impairment (network.m2s)")
@@ -436,7 +439,7 @@ def relay_main(argv: list[str] | None = None) -> int:
             session=args.session,
             zenoh=zenoh_options(args, "router"),
             clock=args.clock,
-            out_dir=Path(args.out) if args.out else None,
+            out_dir=Path(args.out) if args.out else Path("out") / args.session / "netem",
             peer_timeout_s=args.peer_timeout,
         )
         relay = Relay(cfg, opts)

@@ -166,7 +166,7 @@ class SlaveCore:
         imp = self.impedance
         Hx, Hy = imp.H_hat  # Ĥ at t_k, before this tick's update
         sup = self.supervisor
-        gap_s = (self.k - self._fresh_k) * dt
+        gap_s = None if m is None else (self.k - self._fresh_k) * dt
         before = sup.state
         safety = sup.update(t, gap_s, x, y, dx, dy, fx, fy)
         if safety in (HOLD, STOPPED):
@@ -206,7 +206,8 @@ class SlaveCore:
                 t, x, y, dx, dy, xm_x, xm_y, dxm_x, dxm_y,
                 *received, fx, fy, Hx, Hy, Ux, Uy,
                 s_x, s_y, V, q1, q2,
-                master_seq, age_ms, float(SAFETY_STATES.index(safety)), gap_s * 1e3, *cmd,
+                master_seq, age_ms, float(SAFETY_STATES.index(safety)),
+                math.nan if gap_s is None else gap_s * 1e3, *cmd,
             )
         )  # fmt: skip
         force = self.patient.force

@@ -126,9 +126,18 @@ class Supervisor:
         return ""
 
     def update(
-        self, t: float, gap_s: float, x: float, y: float, dx: float, dy: float, fx: float, fy: float
+        self,
+        t: float,
+        gap_s: float | None,
+        x: float,
+        y: float,
+        dx: float,
+        dy: float,
+        fx: float,
+        fy: float,
     ) -> str:
-        """The state for this tick."""
+        """The state for this tick; `gap_s` is None until the first master sample arrives
+        (then the slave waits at its start pose in DEGRADED: no link yet is not a lost one)."""
         cfg = self._cfg
         state = self.state
         f = math.hypot(fx, fy)
@@ -138,15 +147,17 @@ class Supervisor:
             pass
         elif self._stop_requested:
             if state != HOLD:
-                self._go(t, HOLD, "stop requested", gap_s)
+                self._go(t, HOLD, "stop requested", gap_s or 0.0)
             elif self.hold_since_s is not None and t - self.hold_since_s >= cfg.hold_ramp_s - 1e-9:
-                self._go(t, STOPPED, "stop requested", gap_s)
+                self._go(t, STOPPED, "stop requested", gap_s or 0.0)
         elif not cfg.enabled:
             pass
         elif state in (RUN, DEGRADED):
             reason = self.limit_reason(x, y, dx, dy, fx, fy, f_rate)
             if reason:
-                self._go(t, HOLD, reason, gap_s)
+                self._go(t, HOLD, reason, gap_s or 0.0)
+            elif gap_s is None:
+                self._go(t, DEGRADED, "waiting for the master", 0.0)
             elif gap_s > cfg.watchdog_s:
                 self._go(t, HOLD, "watchdog", gap_s)
             elif gap_s > cfg.degraded_gap_s:
@@ -155,14 +166,15 @@ class Supervisor:
                 self._go(t, RUN, "link fresh", gap_s)
         else:  # HOLD
             calm = (
-                gap_s <= cfg.degraded_gap_s
+                gap_s is not None
+                and gap_s <= cfg.degraded_gap_s
                 and math.hypot(fx, fy) < cfg.resume_force_fraction * cfg.force_limit_N
                 and math.hypot(dx, dy) < cfg.resume_speed_mps
                 and cfg.workspace_m[0] <= math.hypot(x, y) <= cfg.workspace_m[1]
             )
             self._good_s = self._good_s + self._dt if calm else 0.0
             if self._good_s >= cfg.resume_after_s - 1e-12:
-                self._go(t, RUN, "resume", gap_s)
+                self._go(t, RUN, "resume", gap_s or 0.0)
         self.ticks[self.state] += 1
         return self.state
 

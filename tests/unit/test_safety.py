@@ -154,3 +154,17 @@ def test_stop_request_holds_then_stops_and_brakes() -> None:
     assert stopped == 1000 + round(cfg.safety.hold_ramp_s / cfg.run.dt_s)
     assert np.all(tr["dxs_x_mps"][stopped + 1 :] == 0.0)
     assert np.all(tr["xs_x_m"][stopped + 1 :] == tr["xs_x_m"][stopped + 1])
+
+
+def test_before_the_first_sample_the_slave_waits_instead_of_holding() -> None:
+    """A delayed link: no sample yet is not a lost link. The slave waits at its start pose
+    (DEGRADED), then follows at once when the first sample arrives: no hold, no glide."""
+    cfg = load_config(None, ["run.duration_s=1", "network.m2s=delay 80ms"])
+    from common.engine import run_inproc
+
+    s = run_inproc(cfg).slave
+    tr = s.trace.columns_dict()
+    states = [SAFETY_STATES[int(v)] for v in tr["safety"]]
+    assert set(states[:80]) == {"DEGRADED"} and set(states[81:]) == {"RUN"}
+    assert np.all(tr["xs_x_m"][:80] == tr["xs_x_m"][0])
+    assert [t.reason for t in s.supervisor.transitions] == ["waiting for the master", "link fresh"]

@@ -82,7 +82,7 @@ def test_run_writes_results_and_resumes(tmp_path: Path) -> None:
     for col in (
         "tracking_rms_tail_rad",
         "master_slave_rms_m",
-        "peak_contact_force_N",
+        "peak_contact_force_norm_N",
         "force_tracking_rms_N",
         "channel_energy_injected_J",
         "stable",
