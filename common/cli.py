@@ -285,6 +285,15 @@ def _add_endpoint_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--timeout", type=float, default=5.0, metavar="S", help="(default: %(default)s)")
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("telerehab")
+    except PackageNotFoundError:
+        return "(not installed)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="telerehab",
@@ -292,6 +301,7 @@ def build_parser() -> argparse.ArgumentParser:
         "impedance slave, netem relay, over Zenoh.",
     )
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser(
@@ -337,7 +347,13 @@ def build_parser() -> argparse.ArgumentParser:
     add_config_args(p)
     p.add_argument("--m2s", metavar="SPEC", help="master -> slave impairment (tc netem words)")
     p.add_argument("--s2m", metavar="SPEC", help="slave -> master impairment")
-    p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime")
+    p.add_argument(
+        "--clock",
+        choices=("realtime", "lockstep"),
+        default="realtime",
+        help="realtime: 1 kHz on the wall clock; lockstep: virtual time, deterministic "
+        "(default: %(default)s)",
+    )
     p.add_argument("--direct", action="store_true", help="no relay: master and slave talk directly")
     p.add_argument(
         "--out", default="out/run", metavar="DIR", help="output folder (default: %(default)s)"
@@ -383,7 +399,14 @@ def build_parser() -> argparse.ArgumentParser:
     csub = p.add_subparsers(dest="config_command", required=True, metavar="ACTION")
     ps = csub.add_parser("show", help="print the resolved config as TOML")
     ps.add_argument("file", nargs="?", help="TOML config file (defaults: the SPEC's)")
-    ps.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    ps.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override one setting, e.g. --set master.gamma=0.1 (repeatable)",
+    )
     ps.add_argument("--json", action="store_true", help="print JSON instead of TOML")
     ps.set_defaults(func=_cmd_config_show)
 
@@ -408,8 +431,22 @@ def build_parser() -> argparse.ArgumentParser:
         "router",
         help="a bare Zenoh router (embedded, no zenohd needed) for sites and relays to meet at",
     )
-    p.add_argument("-l", "--listen", action="append", default=[], metavar="ENDPOINT")
-    p.add_argument("-e", "--connect", action="append", default=[], metavar="ENDPOINT")
+    p.add_argument(
+        "-l",
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)",
+    )
+    p.add_argument(
+        "-e",
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="another router to join (repeatable)",
+    )
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
     p.set_defaults(func=_cmd_router)
 

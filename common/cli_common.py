@@ -117,7 +117,12 @@ def add_run_args(p: argparse.ArgumentParser, *, site: bool) -> None:
         metavar="ID",
         help="shared by the processes of one run, so they join one Rerun recording",
     )
-    p.add_argument("--log-level", default="INFO", help="logging level (default: %(default)s)")
+    p.add_argument(
+        "--log-level",
+        default="INFO",
+        metavar="LEVEL",
+        help="DEBUG, INFO, WARNING or ERROR (default: %(default)s)",
+    )
 
 
 def zenoh_options(args: argparse.Namespace, default_mode: str) -> ZenohOptions:

@@ -235,9 +235,10 @@ def write_metrics(path: Path, metrics: dict[str, Any]) -> None:
     path.write_text(json.dumps(_json_safe(metrics), indent=2) + "\n", encoding="utf-8")
 
 
-def spec_checks(metrics: dict[str, Any]) -> list[tuple[str, str, bool]]:
-    """The SPEC §5 magnitudes as (what, measured, passed) rows, for the reproduce summary."""
-    rows: list[tuple[str, str, bool]] = []
+def spec_checks(metrics: dict[str, Any]) -> list[tuple[str, str, bool | None]]:
+    """The SPEC §5 magnitudes as (what, measured, passed) rows, for the reproduce summary;
+    passed is None where the run is too short to tell."""
+    rows: list[tuple[str, str, bool | None]] = []
     m, s = metrics["master"], metrics["slave"]
 
     def fmt(values: list[float] | None, spec: str = ".2e") -> str:
@@ -246,24 +247,33 @@ def spec_checks(metrics: dict[str, Any]) -> list[tuple[str, str, bool]]:
     tail = m["tracking_rms_tail_rad"]
     rows.append(("tracking RMS, t >= T/2, per joint < 1e-3 rad", fmt(tail), max(tail) < 1e-3))
     after5 = m["max_abs_error_after_5s_rad"]
-    if after5 is not None:
-        rows.append(("max |e| after 5 s < 1e-2 rad", fmt(after5), max(after5) < 1e-2))
+    rows.append(
+        (
+            "max |e| after 5 s < 1e-2 rad",
+            fmt(after5) if after5 else "n/a (run < 5 s)",
+            None if after5 is None else max(after5) < 1e-2,
+        )
+    )
     peak = m["peak_torque_Nm"]
     rows.append(
         ("initial torque spike: a few hundred N·m", fmt(peak, ".0f"), 100 <= max(peak) <= 1000)
     )
     later = m["peak_torque_after_1s_Nm"]
-    if later is not None:
-        rows.append(("torque after 1 s below about 100 N·m", fmt(later, ".0f"), max(later) < 120))
-    err10 = s["H_hat_rel_error_at_10s"]
-    if err10 is not None:
-        rows.append(
-            (
-                "Ĥ within 5 % of H at t = 10 s",
-                fmt([100 * e for e in err10], ".2f") + " %",
-                max(err10) < 0.05,
-            )
+    rows.append(
+        (
+            "torque after 1 s below about 100 N·m",
+            fmt(later, ".0f") if later else "n/a (run < 1 s)",
+            None if later is None else max(later) < 120,
         )
+    )
+    err10 = s["H_hat_rel_error_at_10s"]
+    rows.append(
+        (
+            "Ĥ within 5 % of H at t = 10 s",
+            fmt([100 * e for e in err10], ".2f") + " %" if err10 else "n/a (run < 10 s)",
+            None if err10 is None else max(err10) < 0.05,
+        )
+    )
     force = s["peak_contact_force_N"]
     rows.append(("peak contact force: a few tens of N", fmt(force, ".1f"), 5 <= max(force) <= 100))
     ablation = metrics.get("ablation", {}).get("rbf_off")

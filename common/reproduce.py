@@ -125,7 +125,8 @@ def print_summary(metrics: dict[str, Any], out_dir: Path, console: Console | Non
     table.add_column("measured", justify="right")
     table.add_column("", justify="center")
     for what, measured, ok in spec_checks(metrics):
-        table.add_row(what, measured, "[green]pass[/]" if ok else "[red]FAIL[/]")
+        verdict = "-" if ok is None else "[green]pass[/]" if ok else "[red]FAIL[/]"
+        table.add_row(what, measured, verdict)
     console.print(table)
     run, timing = metrics["run"], metrics["timing"]
     zenoh = run.get("transport") == "zenoh"
