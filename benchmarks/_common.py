@@ -35,9 +35,9 @@ import sys
 import threading
 import time
 from array import array
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import numpy as np
 
@@ -180,12 +180,29 @@ def worker_cmd(role: str, *args: str) -> list[str]:
     return [sys.executable, str(THIS), role, *args]
 
 
+_SCRATCH: list[Path] = []
+
+
+def scratch_dir() -> Path:
+    """A temporary folder for this benchmark's processes' outputs, removed at exit."""
+    if not _SCRATCH:
+        import atexit
+        import shutil
+        import tempfile
+
+        _SCRATCH.append(Path(tempfile.mkdtemp(prefix="telerehab-bench-")))
+        atexit.register(shutil.rmtree, _SCRATCH[0], True)
+    return _SCRATCH[0]
+
+
 def relay_cmd(
     port: int, *, m2s: str = "", seed: int = 1, low_latency: bool = True, session: str = SESSION
 ) -> list[str]:
-    """The real netem relay, realtime clock, listening on port."""
+    """The real netem relay, realtime clock, listening on port (its netem.json goes to a
+    scratch folder: without --out it would write under ./out)."""
     cmd = [sys.executable, "-m", "netem", "--clock", "realtime"]
     cmd += ["-l", f"tcp/127.0.0.1:{port}", "--session", session, "--seed", str(seed)]
+    cmd += ["--out", str(scratch_dir() / f"relay-{port}")]
     cmd += ["--m2s", m2s, "--s2m", "", "--log-level", "WARNING", "--peer-timeout", "30"]
     if not low_latency:
         cmd.append("--no-low-latency")
@@ -206,6 +223,8 @@ class Stack:
     name: str
     sender: Child
     receiver: Child
+    # the sender's UDP port for back-to-back acknowledgements
+    ack_port: int
 
     def run_phase(
         self,
@@ -241,8 +260,6 @@ class Stack:
             "sent": np.int64(sent),
             "ack_timeouts": np.int64(int(ready_fields(done).get("ack_timeouts", 0))),
         }
-
-    ack_port: int
 
 
 # How a Zenoh stack connects sender and receiver:
@@ -358,14 +375,6 @@ def summary(x: np.ndarray) -> dict[str, float]:
         "max": float(x.max()),
         "mean": float(x.mean()),
     }
-
-
-def spread(values: Sequence[float]) -> str:
-    """ "median [min-max]" of per-round figures."""
-    v = [x for x in values if x == x]
-    if not v:
-        return "n/a"
-    return f"{float(np.median(v)):.0f} [{min(v):.0f}-{max(v):.0f}]"
 
 
 def code_note() -> str:
@@ -938,14 +947,6 @@ def _worker_main(argv: Sequence[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
     run = {"sender": _sender, "receiver": _receiver, "udprelay": _udprelay, "zrelay": _zrelay}
     return run[args.role](args)
-
-
-@contextlib.contextmanager
-def timed(label: str, out: IO[str] = sys.stderr) -> Iterator[None]:
-    """Print how long a block took (progress on stderr)."""
-    t0 = time.perf_counter()
-    yield
-    print(f"  [{label}: {time.perf_counter() - t0:.1f} s]", file=out, flush=True)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,8 @@
 """Configured vs measured delay and loss through the REAL netem relay at 1 kHz.
 
-    python benchmarks/netem_fidelity.py [--samples 5000] [--warmup 200] [--seed 7] [--json FILE]
+    python benchmarks/netem_fidelity.py [--samples 5000] [--warmup 200] [--seed 7]
+                                        [--cases all|delay|loss|SPEC;...]
+                                        [--relay real|patched] [--json FILE]
 
 For every case a fresh relay (`python -m netem --clock realtime --m2s SPEC --seed S`) is
 started with a sender (the master: real `master_state` at 1 kHz, absolute-deadline pacing)
@@ -20,7 +22,13 @@ comparisons, on the messages after the warm-up:
   whose spread is the relay's timing error (wake-up, GIL, forwarding).
 For scale, the quantile gap between the same-seed model and a 10^6-draw model of the spec
 (pure sampling noise of `samples` draws) is printed too: against an independent draw the
-target could not be met whatever the relay did.
+target could not be met whatever the relay did. And since the measured latency also holds
+the transport's own spread (the floor is a distribution, not a constant), the quantiles are
+compared once more against "model ⊕ floor": each model delay plus a latency drawn from the
+floor minus its p50; what that leaves is the relay's own timing error.
+
+`--relay patched` runs the relay with the timer-loop changes recommended in
+docs/BENCHMARKS.md (benchmarks/_common.py `_patched_relay`), for an A/B in the same way.
 
 Loss. Delivered fraction against 1 − the configured mean loss, with σ of the delivered
 fraction (binomial for random loss; for Gilbert–Elliott the Markov chain's variance of the
@@ -190,6 +198,7 @@ def main(argv: list[str] | None = None) -> int:
         head = (
             f"{'spec':<40}{'meas p50':>9}{'model p50':>10}{'Δp1':>7}{'Δp50':>7}{'Δp99':>7}"
             f"{'max|Δ|':>8}{'<0.5':>6}  {'per-message error p50/p99/max':>30}  {'noise':>6}"
+            f"{'vs ⊕floor':>10}"
         )
         print(head)
     for case in delay_cases:
@@ -208,13 +217,18 @@ def main(argv: list[str] | None = None) -> int:
         per_msg = meas_ms[sel] - model[idx[sel]] / 1e6 - floor_p50
         ref = reference_delays_ms(spec)
         noise = float(np.max(np.abs(np.percentile(ref, QUANTILES) - q_mod)))
+        # what a perfect relay would give: each model delay plus a transport latency drawn
+        # from this run's floor (minus its p50), so the gap left is the relay's own
+        rng = np.random.default_rng(0)
+        conv = mod_ms + rng.choice(floor_ms, size=mod_ms.size) - floor_p50
+        dq_conv = float(np.max(np.abs(q_meas - np.percentile(conv, QUANTILES))))
         worst = float(np.max(np.abs(dq)))
         ape = np.abs(per_msg)
         print(
             f"{case:<40}{np.median(got):>9.3f}{np.median(mod_ms):>10.3f}{dq[0]:>7.3f}"
             f"{dq[49]:>7.3f}{dq[98]:>7.3f}{worst:>8.3f}{'yes' if worst < 0.5 else 'NO':>6}  "
             f"{np.median(per_msg):>9.3f} {np.percentile(ape, 99):>9.3f} {ape.max():>9.3f}  "
-            f"{noise:>6.3f}"
+            f"{noise:>6.3f}{dq_conv:>10.3f}"
         )
         out["delay"][case] = {  # type: ignore[index]
             "received": int(sel.sum()),
@@ -228,6 +242,7 @@ def main(argv: list[str] | None = None) -> int:
                 "abs_max": float(ape.max()),
             },
             "sampling_noise_max_abs_dq_ms": noise,
+            "max_abs_dq_vs_model_plus_floor_ms": dq_conv,
         }
     if delay_cases:
         print(
@@ -236,7 +251,9 @@ def main(argv: list[str] | None = None) -> int:
         )
         print(
             f"  noise = max|Δ| of a {args.samples}-draw model against a 10^6-draw model "
-            "(what an independent draw alone would give)"
+            "(what an independent draw alone would give); vs ⊕floor = max|Δ| against the "
+            "model's draws each plus a floor latency (minus its p50): the transport's own "
+            "spread taken out, what is left is the relay's timing"
         )
 
     loss_cases = [

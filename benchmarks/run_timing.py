@@ -15,8 +15,10 @@ realtime: `python -m common.cli run --clock realtime --duration 20 --quiet --no-
     with what overlapped the window before its first late tick: a flush, a GC pass, run-queue
     wait (preempted: the CPUs were busy elsewhere), and whether the other site stalled at
     the same moment (a machine-wide cause). Then the same run again with each site's main
-    thread put in SCHED_FIFO (by this script, from outside, as soon as the process appears;
-    needs root) to test the preemption explanation: if the stalls go, preemption was it.
+    thread put in SCHED_FIFO by this script, from outside, as soon as the process appears
+    (needs root): that is while it still imports, so the threads it starts later (Zenoh's,
+    Rerun's) inherit the policy. It tests the preemption explanation: if the stalls go,
+    preemption was it.
 loops: stand-alone 1 kHz loops, each a fresh process for a few seconds, that run the
     master site's realtime tick as `Site._run_realtime` does (Pacer, outgoing, receive,
     step, trace flush every SiteOptions.flush_every ticks) with one thing changed at a time
@@ -85,7 +87,8 @@ LOOP_VARIANTS = (
 )
 # flush: every SiteOptions.flush_every ticks, as the site; flushN: every N ticks instead;
 # spinN: the Pacer spins the last N µs before each deadline (default 300, as the site);
-# fifo: the loop's thread runs SCHED_FIFO (real-time priority 10)
+# fifo: the loop's thread runs SCHED_FIFO (real-time priority 10), set after the Zenoh
+# session is open, so Zenoh's threads keep the normal policy
 LOOP_MODIFIERS = (
     "zenoh",
     "flush",
@@ -544,22 +547,25 @@ def print_site_table(metrics: dict[str, Any]) -> None:
         )
 
 
-def part_realtime(args: argparse.Namespace, work: Path, out: dict[str, Any]) -> None:
-    print(
-        "== realtime: python -m common.cli run --clock realtime "
-        f"--duration {args.duration:g} --quiet --no-figures"
-    )
-    run_dir, instr = work / "realtime", work / "realtime-instr"
+def realtime_run(
+    args: argparse.Namespace, work: Path, name: str, fifo: bool, explain: bool
+) -> dict[str, Any]:
+    """One instrumented realtime `telerehab run`: its per-site figures, then (explain) every
+    stall matched with flush, GC and schedstat."""
+    run_dir, instr = work / name, work / f"{name}-instr"
     with CpuSampler() as cpu:
-        run = run_cli(run_dir, "realtime", args.duration, instr, calls=False)
+        run = run_cli(run_dir, "realtime", args.duration, instr, calls=False, fifo=fifo)
     wall, sched = run.wall_s, run.sched
     if sched is None:
         raise RuntimeError("no schedstat samples")
     metrics = json.loads((run_dir / "metrics.json").read_text())
     inst = read_instrumentation(instr)
     cpu_series = cpu.series()
-    print(f"wall {wall:.1f} s (command); {cpu.report()}")
+    policy = f"; policy set: {sched.fifo_result}" if fifo else ""
+    print(f"wall {wall:.1f} s (command); {cpu.report()}{policy}")
     res: dict[str, Any] = {"wall_s": wall, "cpu": cpu.report(), "sites": {}}
+    if fifo:
+        res["policy"] = sched.fifo_result
     timings = {r: load_timing(run_dir / r / f"{r}_timing.parquet") for r in ("master", "slave")}
     runs = {r: stall_runs(timings[r]) for r in timings}
     print_site_table(metrics)
@@ -567,15 +573,18 @@ def part_realtime(args: argparse.Namespace, work: Path, out: dict[str, Any]) -> 
         t = metrics["timing"]["sites"][role]
         res["sites"][role] = {k: t[k] for k in t if k != "stalls"} | {"stalls": t["stalls"]}
     print()
-    print(
-        f"stalls (runs of ticks woken > {STALL_MS:g} ms late). Window: from the start of the "
-        "last tick that woke on time to the start of the stall's first tick; excess = how far "
-        "the loop fell behind over it [ms]; flush and GC time in it [ms]; over the schedstat "
-        "samples (every 5 ms) spanning it (span): the main thread's time on a CPU (ran) and "
-        "runnable but waiting for one (runq), and the same summed over the process's other "
-        "threads (Zenoh's: thr ran, thr rq) [ms]; other = the other site stalled within 2 ms; "
-        "CPU% = machine busy then"
-    )
+    if explain:
+        print(
+            f"stalls (runs of ticks woken > {STALL_MS:g} ms late). Window: from the start of "
+            "the last tick that woke on time to the start of the stall's first tick; excess = "
+            "how far the loop fell behind over it [ms]; flush and GC time in it [ms]; over the "
+            "schedstat samples (every 5 ms) spanning it (span): the main thread's time on a CPU "
+            "(ran) and runnable but waiting for one (runq), and the same summed over the "
+            "process's other threads (Zenoh's: thr ran, thr rq) [ms]; other = the other site "
+            "stalled within 2 ms; CPU% = machine busy then (/proc/stat)"
+        )
+    else:
+        print("stalls (columns as above):")
     print(
         f"{'site':<7}{'tick':>6}{'late ms':>8}{'excess':>7}{'flush':>7}{'GC (gen:ms)':>16}"
         f"{'span':>6}{'ran':>6}{'runq':>6}{'thr ran':>8}{'thr rq':>7}{'other':>6}{'CPU%':>5}"
@@ -677,33 +686,24 @@ def part_realtime(args: argparse.Namespace, work: Path, out: dict[str, Any]) -> 
         rg = np.asarray(relay_gc["gen"])
         rd = np.asarray(relay_gc["dur"]) / 1e6
         print(f"  netem: GC {len(rg)} passes, max {rd.max() if rd.size else 0:.2f} ms")
-    out["realtime"] = res
+    return res
+
+
+def part_realtime(args: argparse.Namespace, work: Path, out: dict[str, Any]) -> None:
+    print(
+        "== realtime: python -m common.cli run --clock realtime "
+        f"--duration {args.duration:g} --quiet --no-figures"
+    )
+    out["realtime"] = realtime_run(args, work, "realtime", fifo=False, explain=True)
     if args.no_fifo_run:
         return
     print()
     print(
         "== the same run, each site's main thread put in SCHED_FIFO (priority "
-        f"{FIFO_PRIORITY}) by this script as soon as the process appears"
+        f"{FIFO_PRIORITY}) by this script as soon as the process appears (the threads it "
+        "starts later inherit it)"
     )
-    fifo_dir = work / "realtime-fifo"
-    with CpuSampler() as cpu2:
-        run2 = run_cli(fifo_dir, "realtime", args.duration, None, calls=False, fifo=True)
-    result = run2.sched.fifo_result if run2.sched is not None else {}
-    m2 = json.loads((fifo_dir / "metrics.json").read_text())
-    print(f"wall {run2.wall_s:.1f} s (command); {cpu2.report()}; policy set: {result}")
-    print_site_table(m2)
-    for role in ("master", "slave"):
-        st = m2["timing"]["sites"][role]["stalls"]
-        print(
-            f"  {role} stalls: "
-            + (", ".join(f"{x['tick']}: {x['late_ms']:.1f} ms" for x in st) or "none")
-        )
-    out["realtime_fifo"] = {
-        "wall_s": run2.wall_s,
-        "cpu": cpu2.report(),
-        "policy": result,
-        "sites": {r: dict(m2["timing"]["sites"][r]) for r in ("master", "slave")},
-    }
+    out["realtime_fifo"] = realtime_run(args, work, "realtime-fifo", fifo=True, explain=False)
 
 
 # --------------------------------------------------------------------------- loops
@@ -960,7 +960,7 @@ def part_loops(args: argparse.Namespace, out: dict[str, Any]) -> None:
     )
     print(
         f"{'variant':<24}{'miss %':>7}{'jit p99':>8}{'late max':>9}{'work p50/p99':>13}"
-        f"{'stalls':>7}{'GC passes (max ms)':>24}{'flush 1st/med ms':>17}{'loop %':>7}"
+        f"{'stalls':>7}{'GC passes (max ms)':>24}{'flush 1st/med/max':>19}{'loop %':>7}"
         f"{'others %':>9}"
     )
     res = {}
@@ -994,12 +994,12 @@ def part_loops(args: argparse.Namespace, out: dict[str, Any]) -> None:
             for g in ("0", "1", "2")
         )
         f = r["flush_ms"]
-        ftxt = f"{f[0]:.1f}/{np.median(f[1:] or f):.1f}" if f else "-"
+        ftxt = f"{f[0]:.1f}/{np.median(f[1:] or f):.1f}/{max(f):.1f}" if f else "-"
         print(
             f"{v:<24}{100 * sm['deadline_miss_rate']:>7.3f}{sm['period_jitter_us']['p99']:>8.0f}"
             f"{sm['wake_lateness_us']['max'] / 1e3:>9.1f}"
             f"{sm['work_us']['p50']:>7.0f}/{sm['work_us']['p99']:<5.0f}{sm['stall_count']:>7}"
-            f"{gc_txt:>24}{ftxt:>17}{r['cpu_pct']:>7.0f}{usage['others_pct']:>9.0f}"
+            f"{gc_txt:>24}{ftxt:>19}{r['cpu_pct']:>7.0f}{usage['others_pct']:>9.0f}"
         )
         if r["stalls"]:
             print(

@@ -103,6 +103,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         rerun=args.rerun,
         listen=args.listen,
         announce=True,
+        rt_priority=args.rt_priority,
     )
     if args.direct and (cfg.network.m2s or cfg.network.s2m):
         raise ConfigError("--direct runs without the relay: drop --m2s/--s2m (or network.*)")
@@ -368,6 +369,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="where the relay listens, e.g. tcp/0.0.0.0:7447 (default: a free loopback port)",
     )
     p.add_argument("--key-file", metavar="FILE", help=f"session key (or ${ENV_KEY})")
+    p.add_argument(
+        "--rt-priority",
+        type=int,
+        default=10,
+        metavar="N",
+        help="realtime: SCHED_FIFO priority of the processes' loop threads, if permitted "
+        "(0: the normal scheduler; default: %(default)s)",
+    )
     p.add_argument("--quiet", action="store_true", help="no live status table")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument(

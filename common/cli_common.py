@@ -107,6 +107,14 @@ def add_run_args(p: argparse.ArgumentParser, *, site: bool) -> None:
             help="talk to the peer site directly, without the netem relay",
         )
     p.add_argument(
+        "--rt-priority",
+        type=int,
+        default=0,
+        metavar="N",
+        help="realtime: run the 1 kHz loop thread in SCHED_FIFO at priority N (needs root or "
+        "CAP_SYS_NICE; 0: off, the default)",
+    )
+    p.add_argument(
         "--rerun",
         default="off",
         metavar="SPEC",

@@ -7,12 +7,36 @@ clock and sleep functions are injected so tests can drive the pacer with a fake 
 
 from __future__ import annotations
 
+import logging
+import os
 import time
 from array import array
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+def make_realtime(priority: int) -> bool:
+    """Put the calling thread in SCHED_FIFO at `priority` (1-99; 0 does nothing).
+
+    A 1 kHz loop sharing two CPUs with its peers misses deadlines mostly by being preempted
+    (docs/BENCHMARKS.md); a real-time class for the loop thread alone fixes most of it. It
+    needs root or CAP_SYS_NICE: without, it says so and carries on. The kernel's RT
+    throttling still leaves 5 % of each CPU to everything else, and the loop sleeps most of
+    each tick."""
+    if priority <= 0:
+        return False
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (PermissionError, OSError) as exc:
+        log.warning(
+            "cannot run the loop in SCHED_FIFO %d (%s): timing will be looser", priority, exc
+        )
+        return False
+    return True
 
 
 class Pacer:

@@ -57,6 +57,8 @@ class LaunchOptions:
     rerun: str = "save"
     # shared by the processes; derived from the session and the start time when empty
     run_id: str = ""
+    # realtime: SCHED_FIFO priority of each process's loop thread (0: off)
+    rt_priority: int = 10
     # the endpoint the relay (or, direct, the slave) listens on; a free loopback port if None
     listen: str | None = None
     # say where to reach the run (endpoint, netem commands) when it starts
@@ -119,6 +121,8 @@ class Launch:
             cmd += ["-e", self.endpoint]
         if o.key_file and role != "netem":
             cmd += ["--key-file", o.key_file]
+        if o.clock == "realtime" and o.rt_priority > 0:
+            cmd += ["--rt-priority", str(o.rt_priority)]
         if self.rerun.enabled:
             cmd += [f"--rerun={self.rerun.for_child()}", f"--run-id={self.run_id}"]
         return cmd + o.extra_args.get(role, [])
@@ -149,14 +153,12 @@ class Launch:
                 self.rerun, role="launcher", session=o.session, run_id=self.run_id,
                 wall_clock=o.clock == "realtime",
             )  # fmt: skip
-        # the process that listens starts first, so the others find it when they connect
-        first = "slave" if o.direct else "netem"
-        self._spawn(first)
-        self._wait_ready([first])
-        others = ["master"] if o.direct else ["master", "slave"]
-        for role in others:
+        # all at once: the connecting processes keep trying (up to --peer-timeout) until the
+        # listening one is up, so nobody waits for another's start-up
+        roles = ["slave", "master"] if o.direct else ["netem", "master", "slave"]
+        for role in roles:
             self._spawn(role)
-        self._wait_ready(others)
+        self._wait_ready(roles)
         if o.announce:
             print(f"session {o.session} on {self.endpoint}", flush=True)
             if not o.direct:

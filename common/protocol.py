@@ -163,12 +163,18 @@ class Start(NamedTuple):
 
 
 class Grant(NamedTuple):
-    """Lockstep: the relay allows a site to finish tick `tick`; `delivered` is the running
-    count of state messages the relay has forwarded to that site so far."""
+    """Lockstep: the relay allows a site to finish tick `tick`, and hands it the states its
+    channel delivers at that tick (one message per site per tick); `delivered` is the running
+    count of state messages delivered to that site so far."""
 
     tick: int
     delivered: int
+    # (payload, attachment) of each state delivered at this tick, in delivery order
+    states: tuple[tuple[bytes, bytes | None], ...] | None = None
 
+
+# a grant carries the states it delivers, so it may be larger than one state [bytes]
+MAX_GRANT_BYTES = 1 << 20
 
 # Per-field validators. Each returns the value in its record form or raises ProtocolError;
 # the fast path (well-formed input) is one type test and one chained comparison, which also
@@ -246,6 +252,23 @@ def _choice(name: str, allowed: tuple[str, ...]) -> Callable[[Any], str]:
     return check
 
 
+def _states(value: Any) -> tuple[tuple[bytes, bytes | None], ...]:
+    """A list of [payload, attachment-or-nil] byte strings (the states a grant delivers)."""
+    if type(value) is not tuple:
+        raise ProtocolError("wrong_type", "states must be a list of [payload, attachment]")
+    out = []
+    for item in value:
+        if type(item) is not tuple or len(item) != 2 or type(item[0]) is not bytes:
+            raise ProtocolError("wrong_type", "each state must be [payload bytes, attachment]")
+        payload, att = item
+        if att is not None and type(att) is not bytes:
+            raise ProtocolError("wrong_type", "an attachment must be bytes or nil")
+        if len(payload) > MAX_PAYLOAD_BYTES:
+            raise ProtocolError("oversized", f"a delivered state of {len(payload)} bytes")
+        out.append((payload, att))
+    return tuple(out)
+
+
 # magnitude limits: far beyond anything physical, tight enough to stop garbage
 _VALIDATORS: dict[str, Callable[[Any], Any]] = {
     "seq": _integer("seq", 0),
@@ -268,11 +291,12 @@ _VALIDATORS: dict[str, Callable[[Any], Any]] = {
     "f_e_N": _pair("f_e_N", 1e5),
     "H_hat_kg": _pair("H_hat_kg", 1e6),
     "safety": _choice("safety", SAFETY_STATES),
+    "states": _states,
     "wave": _pair("wave", 1e6),
     "wave_energy_J": _number("wave_energy_J", 0.0, 1e15),
 }
 # fields a record may leave out (None when absent; encode omits them when None)
-_OPTIONAL = frozenset({"wave", "wave_energy_J"})
+_OPTIONAL = frozenset({"wave", "wave_energy_J", "states"})
 
 _RECORDS: dict[str, type] = {
     "master_state": MasterState,
@@ -309,8 +333,9 @@ def encode(msg: NamedTuple) -> bytes:
 
 def decode(payload: bytes | bytearray | memoryview, expect: type | None = None) -> Any:
     """Validate and decode one payload; raise ProtocolError naming the failed check."""
-    if len(payload) > MAX_PAYLOAD_BYTES:
-        raise ProtocolError("oversized", f"{len(payload)} bytes > {MAX_PAYLOAD_BYTES}")
+    limit = MAX_GRANT_BYTES if expect is Grant else MAX_PAYLOAD_BYTES
+    if len(payload) > limit:
+        raise ProtocolError("oversized", f"{len(payload)} bytes > {limit}")
     try:
         # arrays as tuples: a valid pair is then already in its record form
         body = msgpack.unpackb(payload, raw=False, strict_map_key=True, use_list=False)

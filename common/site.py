@@ -29,7 +29,7 @@ import msgpack
 import zenoh
 
 from common.auth import Signer, Verifier
-from common.clock import Pacer, TickTiming
+from common.clock import Pacer, TickTiming, make_realtime
 from common.config import Config, config_to_dict
 from common.engine import load_trajectory
 from common.errors import ProtocolError, TransportError
@@ -65,6 +65,8 @@ class SiteOptions:
     start_lead_s: float = 0.2
     # status publication period [ticks]
     status_every: int = 100
+    # realtime: SCHED_FIFO priority of the loop thread (0: the normal scheduler)
+    rt_priority: int = 0
     # Rerun: off | spawn | connect[=URL] | serve[=PORT] | save=PATH (docs/RERUN.md)
     rerun: str = "off"
     # run id shared by the processes of one run: they join one Rerun recording
@@ -323,6 +325,11 @@ class Site:
 
     def _run(self) -> SiteReport:
         self._stop.install()
+        # pyarrow's default pool (mimalloc) makes about one trace flush in 30 take 6-9 ms of
+        # kernel time; the system allocator does not (docs/BENCHMARKS.md)
+        import pyarrow as pa
+
+        pa.set_memory_pool(pa.system_memory_pool())
         opts = self.opts
         if opts.out_dir is not None:
             opts.out_dir.mkdir(parents=True, exist_ok=True)
@@ -342,7 +349,9 @@ class Site:
             relay = not opts.direct
             if lockstep:
                 self._lockstep = _Lockstep(self, out_pub, status_pub, n_ticks, relay)
-            session.declare_subscriber(self._in_key, self._on_data)
+            if not (lockstep and relay):
+                # in lockstep the relay hands the states over inside its grants
+                session.declare_subscriber(self._in_key, self._on_data)
             if lockstep and relay:
                 session.declare_subscriber(self.keys.grant(self.role), self._on_grant)
             start_pub = None
@@ -467,6 +476,7 @@ class Site:
     ) -> None:
         core = self.core
         start_mono = self._wait_start(start_pub, n_ticks)
+        self._status_extra["sched_fifo"] = make_realtime(self.opts.rt_priority)
         pacer = Pacer(self.cfg.run.dt_ns, start_mono)
         self.timing = timing = TickTiming(pacer)
         inbox = self._inbox
@@ -610,6 +620,10 @@ class _Lockstep:
             if grant.tick != self.core.k:
                 self._fail(f"{self.site.role}: grant of tick {grant.tick} in tick {self.core.k}")
                 return
+            now = self.core.k * self.dt_ns
+            for state, attachment in grant.states or ():
+                self.core.receive(state, now, attachment)
+                self.site.received += 1
             self.granted = grant.delivered
             self._advance()
 
@@ -716,6 +730,7 @@ def site_main(role: Role, argv: list[str] | None = None) -> int:
             out_dir=Path(args.out) if args.out else Path("out") / args.session / role,
             peer_timeout_s=args.peer_timeout,
             key=session_key(args),
+            rt_priority=args.rt_priority,
         )
         return lambda: run_site(cfg, opts)
 

@@ -30,6 +30,7 @@ from typing import Any, Literal
 
 import zenoh
 
+from common.clock import make_realtime
 from common.config import Config, config_to_dict
 from common.errors import NetemSpecError, ProtocolError, TransportError
 from common.metrics import write_metrics
@@ -63,6 +64,8 @@ class RelayOptions:
     # Rerun: off | spawn | connect[=URL] | serve[=PORT] | save=PATH (docs/RERUN.md)
     rerun: str = "off"
     run_id: str = ""
+    # realtime: SCHED_FIFO priority of the timer loop thread (0: the normal scheduler)
+    rt_priority: int = 0
 
 
 class Relay:
@@ -94,6 +97,10 @@ class Relay:
         self._error: str | None = None
         self._last_progress = time.monotonic()
         self._viz: Any = None
+        # the due time the realtime timer loop sleeps towards (0 while it is awake)
+        self._timer_target = 0
+        # lockstep: whether anyone subscribes to each .../rx key
+        self._observed = {d: True for d in DIRECTIONS}
 
     # -- forwarding -------------------------------------------------------------------------
 
@@ -115,7 +122,11 @@ class Relay:
                 self.pair.push(direction, payload, att.to_bytes() if att is not None else None, now)
                 due = self.pair.pop_due(direction, now)
                 self._forward(direction, due)
-                self._wake.notify()
+                # wake the timer only when this message is due before what it sleeps towards:
+                # waking it for every arrival costs the GIL and the lock for nothing
+                nxt = self.pair.next_due_ns()
+                if nxt is not None and nxt < self._timer_target:
+                    self._wake.notify()
 
         return callback
 
@@ -149,17 +160,27 @@ class Relay:
         self._have[direction] = True
         if not all(self._have.values()):
             return
+        if k % 100 == 0:
+            # observers of .../rx get the states too; nobody listening, no puts (checked
+            # now and then: a put costs as much as the rest of a tick)
+            self._observed = {d: pub.matching_status.matching for d, pub in self._pubs.items()}
+            self._log_viz(now * 1e-9)
+        grants = {}
         for d in DIRECTIONS:
             due = self.pair.pop_due(d, now)
-            self._forward(d, due)
-            self._delivered[_RECEIVER[d]] += len(due)
+            if self._observed[d]:
+                self._forward(d, due)
+            else:
+                self.forwarded[d] += len(due)
+            receiver = _RECEIVER[d]
+            self._delivered[receiver] += len(due)
+            grants[receiver] = due
         self._have = {d: False for d in DIRECTIONS}
         self._last_progress = time.monotonic()
-        if k % 100 == 0:
-            self._log_viz(now * 1e-9)
         self.tick = k + 1
+        # one message per site per tick: the grant carries the states delivered with it
         for role, pub in self._grants.items():
-            pub.put(encode(Grant(k, self._delivered[role])))
+            pub.put(encode(Grant(k, self._delivered[role], tuple(grants[role]))))
         if self.tick >= self.cfg.run.n_ticks:
             self._done.set()
 
@@ -308,12 +329,9 @@ class Relay:
             )
             sites = [self.keys.alive("master"), self.keys.alive("slave")]
             watch.wait(sites, opts.peer_timeout_s, "netem waiting for both sites", self.stop)
-            wait_matching(
-                [*self._pubs.values(), *self._grants.values()],
-                opts.peer_timeout_s,
-                "netem",
-                self.stop,
-            )
+            # lockstep hands the states over in the grants; realtime puts them on .../rx
+            needed = self._grants.values() if lockstep else self._pubs.values()
+            wait_matching(list(needed), opts.peer_timeout_s, "netem", self.stop)
             try:
                 if lockstep:
                     self._run_lockstep()
@@ -365,6 +383,7 @@ class Relay:
             raise TransportError(self._error)
 
     def _run_realtime(self, watch: PeerWatch, sites: list[str]) -> None:
+        make_realtime(self.opts.rt_priority)
         t0 = time.monotonic_ns()
         dt_ns = self.cfg.run.dt_ns
         gone_since: int | None = None
@@ -384,10 +403,14 @@ class Relay:
                 nxt = self.pair.next_due_ns()
                 wait_ns = 10_000_000 if nxt is None else nxt - now - spin_ns
                 if wait_ns > 0:
+                    self._timer_target = 1 << 62 if nxt is None else nxt
                     self._wake.wait(timeout=min(wait_ns, 10_000_000) * 1e-9)
+                    self._timer_target = 0
+                    nxt = None  # woken early or near the due time: look again from the top
             if nxt is not None:
+                # the last ~200 µs: spin, yielding the GIL so the callbacks can stamp arrivals
                 while time.monotonic_ns() < nxt:
-                    pass
+                    time.sleep(0)
             if all(not watch.alive(k) for k in sites):
                 gone_since = gone_since or time.monotonic_ns()
                 if time.monotonic_ns() - gone_since > self.opts.linger_s * 1e9:
@@ -436,6 +459,7 @@ def relay_main(argv: list[str] | None = None) -> int:
         opts = RelayOptions(
             rerun=args.rerun,
             run_id=args.run_id or "",
+            rt_priority=args.rt_priority,
             session=args.session,
             zenoh=zenoh_options(args, "router"),
             clock=args.clock,
