@@ -58,6 +58,11 @@ def zenoh_config(opts: ZenohOptions) -> zenoh.Config:
         conf.insert_json5("scouting/multicast/enabled", json.dumps(opts.multicast_scouting))
         if opts.connect:
             conf.insert_json5("connect/timeout_ms", str(int(opts.connect_timeout_s * 1000)))
+            # processes start together: retry soon (Zenoh's default first retry is 1 s)
+            conf.insert_json5(
+                "connect/retry",
+                '{"period_init_ms": 50, "period_max_ms": 1000, "period_increase_factor": 2}',
+            )
         if opts.low_latency:
             conf.insert_json5("transport/unicast/lowlatency", "true")
             conf.insert_json5("transport/unicast/qos/enabled", "false")
