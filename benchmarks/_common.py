@@ -9,6 +9,7 @@ Run as a script, this file is the worker the benchmarks start (not meant to be r
     python benchmarks/_common.py sender   --stack zenoh|udp ...   (the "master")
     python benchmarks/_common.py receiver --stack zenoh|udp ...   (the "slave")
     python benchmarks/_common.py udprelay --to PORT               (raw-UDP baseline relay)
+    python benchmarks/_common.py zrelay   --listen ENDPOINT ...   (bare Python Zenoh relay)
 
 Sender and receiver exchange real `master_state` payloads (`common.protocol.encode`) whose
 `t_send_ns` is `time.monotonic_ns()` just before encoding: CLOCK_MONOTONIC is one clock for
@@ -264,13 +265,11 @@ class Stack:
 
 # How a Zenoh stack connects sender and receiver:
 # relay    the real netem relay (router; Python callback → channel model → put)
-# patched  the real relay with the timer-loop changes recommended for netem/relay.py
-#          (see `_patched_relay`)
 # pyrelay  a minimal Python Zenoh relay: router, callback → put, nothing else
 # router   a bare Zenoh router (`telerehab router`): routing in Rust, no Python hop; the
 #          receiver subscribes m2s/tx
 # direct   no third process: the receiver listens (peer), the sender connects (peer)
-TOPOLOGIES = ("relay", "patched", "pyrelay", "router", "direct")
+TOPOLOGIES = ("relay", "pyrelay", "router", "direct")
 
 
 class ZenohStack(Stack):
@@ -297,10 +296,8 @@ class ZenohStack(Stack):
         recv_args = [*common, "--connect", endpoint]
         send_args = [*common, "--connect", endpoint]
         self.relay: Child | None = None
-        if topology in ("relay", "patched"):
+        if topology == "relay":
             cmd = relay_cmd(port, m2s=m2s, seed=seed, low_latency=low_latency)
-            if topology == "patched":
-                cmd = worker_cmd("patchedrelay", *cmd[3:])
             self.relay = children.start(f"{name}/relay", cmd)
             self.relay.wait_line(RELAY_READY, ready_timeout_s)
         elif topology == "pyrelay":
@@ -850,84 +847,7 @@ def _zrelay(args: argparse.Namespace) -> int:
     return 0
 
 
-def _patched_relay(argv: Sequence[str]) -> int:
-    """The real relay (`netem.relay.relay_main`) with the two changes this benchmark suite
-    recommends for netem/relay.py, so that their effect can be measured (nothing else
-    differs; the two methods are copies of the relay's at commit d9bfd6a with the changes):
-
-    1. `_on_realtime`'s callback wakes the timer loop (`_wake.notify()`) only when the
-       message it pushed is due before the time the loop sleeps towards. Unpatched, every
-       arrival wakes the timer thread, which then takes the GIL and the lock for nothing.
-    2. `_run_realtime` re-evaluates after every wait instead of spinning to the due time it
-       computed before the wait: unpatched, a wait cut short by a notify is followed by a
-       busy spin of up to the whole remaining time (the relay then burns most of a core at
-       1 kHz with a delay, and holds the GIL while the Zenoh callbacks wait to stamp their
-       arrivals), and the last ~200 µs spin calls `time.sleep(0)`, which lets the callback
-       threads take the GIL.
-    """
-    from netem import relay
-    from netem.pair import DIRECTIONS
-
-    never = 1 << 62
-
-    def _on_realtime(self: Any, direction: str) -> Callable[[Any], None]:
-        def callback(sample: Any) -> None:
-            att = sample.attachment
-            payload = sample.payload.to_bytes()
-            with self._lock:
-                now = time.monotonic_ns()
-                self.pair.push(direction, payload, att.to_bytes() if att is not None else None, now)
-                due = self.pair.pop_due(direction, now)
-                self._forward(direction, due)
-                nxt = self.pair.next_due_ns()
-                if nxt is not None and nxt < getattr(self, "_timer_target", 0):
-                    self._wake.notify()
-
-        return callback
-
-    def _run_realtime(self: Any, watch: Any, sites: list[str]) -> None:
-        t0 = time.monotonic_ns()
-        dt_ns = self.cfg.run.dt_ns
-        gone_since: int | None = None
-        spin_ns = 200_000
-        next_viz = t0
-        while not self.stop.is_set():
-            with self._lock:
-                now = time.monotonic_ns()
-                for d in DIRECTIONS:
-                    due = self.pair.pop_due(d, now)
-                    if due:
-                        self._forward(d, due)
-                self.tick = (now - t0) // dt_ns
-                if now >= next_viz and hasattr(self, "_log_viz"):
-                    self._log_viz((now - t0) * 1e-9)
-                    next_viz = now + 100_000_000
-                nxt = self.pair.next_due_ns()
-                wait_ns = 10_000_000 if nxt is None else nxt - now - spin_ns
-                if wait_ns > 0:
-                    self._timer_target = never if nxt is None else nxt
-                    self._wake.wait(timeout=min(wait_ns, 10_000_000) * 1e-9)
-                    self._timer_target = 0
-                    nxt = None  # woken early or close to the due time: look again
-            if nxt is not None:
-                while time.monotonic_ns() < nxt:
-                    time.sleep(0)
-            if all(not watch.alive(k) for k in sites):
-                gone_since = gone_since or time.monotonic_ns()
-                if time.monotonic_ns() - gone_since > self.opts.linger_s * 1e9:
-                    break
-            else:
-                gone_since = None
-
-    relay.Relay._on_realtime = _on_realtime  # type: ignore[method-assign]
-    relay.Relay._run_realtime = _run_realtime  # type: ignore[method-assign]
-    return relay.relay_main(list(argv))
-
-
 def _worker_main(argv: Sequence[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if argv[:1] == ["patchedrelay"]:
-        return _patched_relay(argv[1:])
     p = argparse.ArgumentParser(description="benchmark worker (started by the benchmarks)")
     sub = p.add_subparsers(dest="role", required=True)
     for role in ("sender", "receiver", "zrelay"):

@@ -77,8 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--stacks",
         default="zenoh,udp,zenoh-noll",
         help="comma list of stacks (default: %(default)s); udp is the baseline. Diagnostic "
-        "stacks: zenoh-patched (the real relay, timer loop woken only when a message is in "
-        "flight), zenoh-pyrelay (a bare Python Zenoh relay), zenoh-router (a bare Zenoh "
+        "stacks: zenoh-pyrelay (a bare Python Zenoh relay), zenoh-router (a bare Zenoh "
         "router, no Python hop), zenoh-direct (peer to peer, no third process)",
     )
     p.add_argument("--period-us", type=int, default=1000, help="spacing of the paced phases")
@@ -90,7 +89,6 @@ def build_parser() -> argparse.ArgumentParser:
 ZENOH_STACKS = {
     "zenoh": ("relay", True),
     "zenoh-noll": ("relay", False),
-    "zenoh-patched": ("patched", True),
     "zenoh-pyrelay": ("pyrelay", True),
     "zenoh-router": ("router", True),
     "zenoh-direct": ("direct", True),

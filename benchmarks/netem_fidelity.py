@@ -1,8 +1,7 @@
 """Configured vs measured delay and loss through the REAL netem relay at 1 kHz.
 
     python benchmarks/netem_fidelity.py [--samples 5000] [--warmup 200] [--seed 7]
-                                        [--cases all|delay|loss|SPEC;...]
-                                        [--relay real|patched] [--json FILE]
+                                        [--cases all|delay|loss|SPEC;...] [--json FILE]
 
 For every case a fresh relay (`python -m netem --clock realtime --m2s SPEC --seed S`) is
 started with a sender (the master: real `master_state` at 1 kHz, absolute-deadline pacing)
@@ -26,9 +25,6 @@ target could not be met whatever the relay did. And since the measured latency a
 the transport's own spread (the floor is a distribution, not a constant), the quantiles are
 compared once more against "model ⊕ floor": each model delay plus a latency drawn from the
 floor minus its p50; what that leaves is the relay's own timing error.
-
-`--relay patched` runs the relay with the timer-loop changes recommended in
-docs/BENCHMARKS.md (benchmarks/_common.py `_patched_relay`), for an A/B in the same way.
 
 Loss. Delivered fraction against 1 − the configured mean loss, with σ of the delivered
 fraction (binomial for random loss; for Gilbert–Elliott the Markov chain's variance of the
@@ -84,13 +80,6 @@ def build_parser() -> argparse.ArgumentParser:
         default="all",
         help="'all', 'delay', 'loss', or ';'-separated netem specs (a floor case always runs)",
     )
-    p.add_argument(
-        "--relay",
-        choices=("real", "patched"),
-        default="real",
-        help="real: python -m netem (default); patched: the same relay with the timer-loop "
-        "changes recommended in docs/BENCHMARKS.md (benchmarks/_common.py _patched_relay)",
-    )
     p.add_argument("--json", metavar="FILE", help="also write every figure as JSON here")
     return p
 
@@ -141,10 +130,7 @@ def run_case(spec_text: str, args: argparse.Namespace, phase: int) -> dict[str, 
     # the model says how many will arrive: the receiver need not wait out the drain time
     expected = int(np.count_nonzero(model_delays_ns(spec, args.seed, n) >= 0))
     with Children() as children:
-        topology = "relay" if args.relay == "real" else "patched"
-        stack = ZenohStack(
-            children, spec_text or "floor", topology=topology, m2s=spec_text, seed=args.seed
-        )
+        stack = ZenohStack(children, spec_text or "floor", m2s=spec_text, seed=args.seed)
         rec = stack.run_phase(phase, f"period:{PERIOD_NS}", n, expected=expected, drain_s=drain_s)
     return rec
 
@@ -182,10 +168,7 @@ def main(argv: list[str] | None = None) -> int:
     floor_p50 = float(np.median(floor_ms))
     out: dict[str, object] = {"floor_us": fs, "delay": {}, "loss": {}}
     print()
-    print(
-        f"{args.relay} relay, seed {args.seed}, {args.samples} messages per case after "
-        f"{args.warmup} warm-up, 1 kHz"
-    )
+    print(f"seed {args.seed}, {args.samples} messages per case after {args.warmup} warm-up, 1 kHz")
     print(
         f"floor (zero impairment, same run): one-way p50 {fs['p50']:.0f} µs, p99 "
         f"{fs['p99']:.0f} µs, max {fs['max']:.0f} µs; subtracted: p50"

@@ -1,12 +1,16 @@
 """Timing of whole runs: realtime deadline misses and stalls (and their cause), lockstep speed.
 
     python benchmarks/run_timing.py [--parts realtime,loops,lockstep] [--duration 20]
-                                    [--loop-seconds 4] [--keep DIR] [--json FILE]
+                                    [--loop-seconds 4] [--loop-variants V,...]
+                                    [--lockstep-repeats 1] [--no-rt0-run] [--keep DIR]
+                                    [--json FILE]
 
-realtime: `python -m common.cli run --clock realtime --duration 20 --quiet --no-figures`;
-    prints per site the deadline-miss rate (target < 0.1 %), period jitter (p99 target
-    < 500 µs), wake-up lateness, work time and the stalls (tick, late_ms). Then explains every
-    stall from the outside, without touching the sites' code: a `sitecustomize.py` put on
+realtime: `python -m common.cli run --clock realtime --duration 20 --quiet --no-figures`,
+    as the project runs it (the launcher's default `--rt-priority` puts the loop thread of
+    each site and of the relay in SCHED_FIFO, if permitted); prints per site the
+    deadline-miss rate (target < 0.1 %), period jitter (p99 target < 500 µs), wake-up
+    lateness, work time and the stalls (tick, late_ms). Then explains every stall from the
+    outside, without touching the sites' code: a `sitecustomize.py` put on
     PYTHONPATH for the run records, inside each process, every garbage collection
     (`gc.callbacks`: start, duration, generation) and every trace flush
     (`Site._flush_trace`); while the run goes, this script samples the threads'
@@ -14,25 +18,27 @@ realtime: `python -m common.cli run --clock realtime --duration 20 --quiet --no-
     the machine's `/proc/stat`. Each stall (a run of ticks that woke > 5 ms late) is matched
     with what overlapped the window before its first late tick: a flush, a GC pass, run-queue
     wait (preempted: the CPUs were busy elsewhere), and whether the other site stalled at
-    the same moment (a machine-wide cause). Then the same run again with each site's main
-    thread put in SCHED_FIFO by this script, from outside, as soon as the process appears
-    (needs root): that is while it still imports, so the threads it starts later (Zenoh's,
-    Rerun's) inherit the policy. It tests the preemption explanation: if the stalls go,
-    preemption was it.
+    the same moment (a machine-wide cause). The scheduling policy each process's main (loop)
+    thread ended up with is read from outside and printed. Then the same run again with
+    `--rt-priority 0`, every process on the normal scheduler: the A/B of what the real-time
+    scheduling buys (skip it with --no-rt0-run).
 loops: stand-alone 1 kHz loops, each a fresh process for a few seconds, that run the
     master site's realtime tick as `Site._run_realtime` does (Pacer, outgoing, receive,
-    step, trace flush every SiteOptions.flush_every ticks) with one thing changed at a time
-    (see LOOP_VARIANTS): trace flush on/off, a Zenoh session publishing at 1 kHz to a peer
-    process that publishes back (callback → queue, as the site) on/off, `gc.disable()`,
-    `gc.freeze()`, flush period, spin time, SCHED_FIFO; each stall is classified the same
-    way (GC passes recorded in the loop, schedstat sampled from here).
+    step, trace flush every SiteOptions.flush_every ticks into a TraceFile with pyarrow's
+    system memory pool, as the site) on the normal scheduler, with one thing changed at a
+    time (see LOOP_VARIANTS): trace flush on/off, a Zenoh session publishing at 1 kHz to a
+    peer process that publishes back (callback → queue, as the site) on/off, `gc.disable()`,
+    `gc.freeze()`, flush period, spin time, SCHED_FIFO (as `--rt-priority` sets it); each
+    stall is classified the same way (GC passes recorded in the loop, schedstat sampled from
+    here).
 lockstep: `python -m common.cli run --clock lockstep --duration 20` wall time and real-time
-    factor (target >= 2x); alternated with a prototype of the change recommended for it
-    (the relay sends each site one message per tick: the grant with the states inside,
-    patched in from outside by the same sitecustomize; its traces must equal the plain
-    run's); then once instrumented, to split the tick along its critical path: relay →
-    grant reaches the later site (down) → it steps and publishes (site) → the state reaches
-    the relay (up) → the relay forwards and grants (relay); one monotonic clock for all.
+    factor (target >= 2x), `--lockstep-repeats` times; then once instrumented (by the same
+    sitecustomize, which times the calls), to split the tick along its critical path: the
+    relay sends the grants (each with the states it delivers inside) → the later site's
+    grant callback starts (down) → it steps and publishes (site) → its state reaches the
+    relay (up) → the relay pops what its channels deliver and grants (relay); one monotonic
+    clock for all processes. Every run's traces must equal the first run's (lockstep is
+    deterministic, and the instrumentation must not change what runs).
 """
 
 from __future__ import annotations
@@ -68,8 +74,6 @@ from _common import (
 )
 
 STALL_MS = 5.0
-# real-time priority of the SCHED_FIFO experiments (1..99; the kernel's threads use 50+)
-FIFO_PRIORITY = 10
 TARGET_MISS_RATE = 0.001
 TARGET_JITTER_P99_US = 500.0
 TARGET_RTF = 2.0
@@ -87,8 +91,9 @@ LOOP_VARIANTS = (
 )
 # flush: every SiteOptions.flush_every ticks, as the site; flushN: every N ticks instead;
 # spinN: the Pacer spins the last N µs before each deadline (default 300, as the site);
-# fifo: the loop's thread runs SCHED_FIFO (real-time priority 10), set after the Zenoh
-# session is open, so Zenoh's threads keep the normal policy
+# fifo: the loop's thread runs SCHED_FIFO at `telerehab run`'s default --rt-priority, set
+# (by common.clock.make_realtime, as the site does) after the Zenoh session is open, so
+# Zenoh's threads keep the normal policy
 LOOP_MODIFIERS = (
     "zenoh",
     "flush",
@@ -117,12 +122,12 @@ def loop_modifiers(variant: str) -> set[str]:
 
 # Installed as sitecustomize.py (PYTHONPATH) for the runs: records GC passes and selected
 # calls in arrays (no Python objects per event, so it does not feed the GC it watches) and
-# writes them as JSON at exit. Active only in the three telerehab processes.
+# writes them as JSON at exit. Active only in the three telerehab processes; it wraps
+# methods, it changes no behaviour.
 INSTRUMENT = r'''
 """benchmarks/run_timing.py instrumentation: GC passes and timed calls, dumped at exit."""
 import atexit, gc, json, os, sys, time
 from array import array
-from dataclasses import dataclass
 
 _dir = os.environ.get("BENCH_INSTRUMENT_DIR")
 _argv = list(getattr(sys, "orig_argv", []))
@@ -165,69 +170,6 @@ if _dir and _role:
         timed.__wrapped__ = func
         setattr(cls, name, timed)
 
-    if os.environ.get("BENCH_PATCH_BUNDLE"):
-        # prototype (lockstep): the relay sends each site ONE message per tick, its grant
-        # with the states it delivers inside, instead of the states on .../rx and then the
-        # grant; the sites apply the states, then advance, as before (same order, same time)
-        import msgpack as _mp
-        if _role == "netem":
-            import netem.relay as _r
-
-            def _arrival(self, direction, payload, attachment):
-                if self._done.is_set():
-                    return
-                k = self.tick
-                now = k * self.cfg.run.dt_ns
-                self.pair.push(direction, payload, attachment, now)
-                try:
-                    msg = _r.decode(payload, _r._RECORD[direction])
-                except _r.ProtocolError:
-                    self.foreign[direction] += 1
-                    return
-                if msg.seq != k:
-                    self._fail(f"netem: {direction} sent tick {msg.seq} during tick {k}")
-                    return
-                self._have[direction] = True
-                if not all(self._have.values()):
-                    return
-                states = {}
-                for d in _r.DIRECTIONS:
-                    due = self.pair.pop_due(d, now)
-                    self.forwarded[d] += len(due)
-                    self._delivered[_r._RECEIVER[d]] += len(due)
-                    states[_r._RECEIVER[d]] = [[p, a] for p, a in due]
-                self._have = {d: False for d in _r.DIRECTIONS}
-                self._last_progress = time.monotonic()
-                if k % 100 == 0 and hasattr(self, "_log_viz"):
-                    self._log_viz(now * 1e-9)
-                self.tick = k + 1
-                for role, pub in self._grants.items():
-                    pub.put(_mp.packb({"tick": k, "delivered": self._delivered[role],
-                                       "states": states[role]}, use_bin_type=True))
-                if self.tick >= self.cfg.run.n_ticks:
-                    self._done.set()
-
-            _r.Relay._lockstep_arrival = _arrival
-        else:
-            import common.site as _s
-
-            def _on_grant(self, payload):
-                with self.lock:
-                    if self.done.is_set():
-                        return
-                    g = _mp.unpackb(payload, raw=False)
-                    if g["tick"] != self.core.k:
-                        self._fail(f"grant of tick {g['tick']} in tick {self.core.k}")
-                        return
-                    now = self.core.k * self.dt_ns
-                    for p, a in g["states"]:
-                        self.core.receive(p, now, a)
-                        self.site.received += 1
-                    self.granted = g["delivered"]
-                    self._advance()
-
-            _s._Lockstep.on_grant = _on_grant
-
     if _role in ("master", "slave"):
         import common.site as _site
         _wrap(_site.Site, "_flush_trace", "flush")
@@ -236,15 +178,17 @@ if _dir and _role:
                 from master_site.core import MasterCore as _Core
             else:
                 from slave_site.core import SlaveCore as _Core
-            _wrap(_site._Lockstep, "on_data", "on_data")
+            # lockstep via the relay: the grant callback applies the states it carries,
+            # steps and publishes (_Lockstep.on_data is not called: no .../rx subscriber)
             _wrap(_site._Lockstep, "on_grant", "on_grant")
             _wrap(_site.Site, "_publish_state", "publish_state")
             _wrap(_Core, "step", "step")
             _wrap(_Core, "receive", "receive")
     elif os.environ.get("BENCH_INSTRUMENT_CALLS"):
         import netem.relay as _relay
+        # every state arrival; the one that completes a tick also pops what the channels
+        # deliver and puts both grants (Relay._forward is not called: nobody observes .../rx)
         _wrap(_relay.Relay, "_lockstep_arrival", "lockstep_arrival")
-        _wrap(_relay.Relay, "_forward", "forward")
 
     def _dump():
         out = {"role": _role, "pid": os.getpid(),
@@ -279,12 +223,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--lockstep-repeats",
         type=int,
         default=1,
-        help="lockstep: pairs of (plain, prototype) runs, alternated (default: %(default)s)",
+        help="lockstep: uninstrumented runs before the instrumented one (default: %(default)s)",
     )
     p.add_argument(
-        "--no-fifo-run",
+        "--no-rt0-run",
         action="store_true",
-        help="realtime: skip the second run with the sites' main threads in SCHED_FIFO",
+        help="realtime: skip the second run with --rt-priority 0 (the normal scheduler), the "
+        "A/B against the default SCHED_FIFO",
     )
     p.add_argument("--keep", metavar="DIR", help="keep the runs' outputs in DIR")
     p.add_argument("--json", metavar="FILE", help="also write every figure as JSON here")
@@ -344,7 +289,8 @@ def overlaps(starts: np.ndarray, durs: np.ndarray, lo: int, hi: int) -> np.ndarr
 
 class SchedSampler:
     """Samples schedstat (time on a CPU, time runnable waiting for one) of the threads of a
-    launcher's children, by role: the main thread, and the sum over the other threads."""
+    launcher's children, by role: the main thread, and the sum over the other threads; and
+    the scheduling policy of each main thread (the one that runs the loop)."""
 
     ROLES: ClassVar[dict[str, str]] = {
         "master_site": "master",
@@ -357,12 +303,10 @@ class SchedSampler:
         parent_pid: int | None,
         period_s: float = 0.005,
         pids: dict[str, int] | None = None,
-        fifo: tuple[str, ...] = (),
     ) -> None:
         self.parent = parent_pid
-        # roles whose main thread this sampler puts in SCHED_FIFO as soon as it finds them
-        self.fifo = fifo
-        self.fifo_result: dict[str, str] = {}
+        # per role: the main thread's policy when last seen, e.g. "SCHED_FIFO 10"
+        self.policy: dict[str, str] = {}
         self.period_s = period_s
         self.pids: dict[str, int] = dict(pids or {})
         self.tids: dict[str, list[int]] = {}
@@ -388,19 +332,21 @@ class SchedSampler:
                     if role:
                         self.pids[role] = int(p.name)
                         self.series[role] = tuple(array("q") for _ in range(5))
-                        if role in self.fifo:
-                            try:
-                                os.sched_setscheduler(
-                                    int(p.name), os.SCHED_FIFO, os.sched_param(FIFO_PRIORITY)
-                                )
-                                self.fifo_result[role] = "SCHED_FIFO"
-                            except OSError as exc:
-                                self.fifo_result[role] = f"failed ({exc.strerror})"
 
     def _refresh_tids(self) -> None:
+        names = {
+            os.SCHED_OTHER: "SCHED_OTHER",
+            os.SCHED_FIFO: "SCHED_FIFO",
+            os.SCHED_RR: "SCHED_RR",
+        }
         for role, pid in self.pids.items():
             with contextlib.suppress(OSError, ValueError):
                 self.tids[role] = sorted(int(t.name) for t in Path(f"/proc/{pid}/task").iterdir())
+                policy = os.sched_getscheduler(pid)
+                name = names.get(policy, str(policy))
+                if policy in (os.SCHED_FIFO, os.SCHED_RR):
+                    name += f" {os.sched_getparam(pid).sched_priority}"
+                self.policy[role] = name
 
     def _run(self) -> None:
         n = 0
@@ -478,12 +424,11 @@ def run_cli(
     duration: float,
     instrument: Path | None,
     calls: bool,
-    bundle: bool = False,
-    fifo: bool = False,
+    rt_priority: int | None = None,
 ) -> CliRun:
     """One `python -m common.cli run` (its own session, ended in `finally`), optionally with
-    the instrumentation on its PYTHONPATH (`calls`: time the lockstep calls too; `bundle`:
-    the one-message-per-site lockstep prototype); realtime runs are sampled with
+    the instrumentation on its PYTHONPATH (`calls`: time the lockstep calls too) and an
+    explicit `--rt-priority` (None: the launcher's default); realtime runs are sampled with
     SchedSampler."""
     env = {}
     if instrument is not None:
@@ -497,19 +442,15 @@ def run_cli(
         env["BENCH_INSTRUMENT_DIR"] = str(instrument)
         if calls:
             env["BENCH_INSTRUMENT_CALLS"] = "1"
-        if bundle:
-            env["BENCH_PATCH_BUNDLE"] = "1"
     cmd = [sys.executable, "-m", "common.cli", "run", "--clock", clock]
     cmd += ["--duration", str(duration), "--quiet", "--no-figures", "--out", str(out)]
     cmd += ["--session", f"timing{os.getpid()}"]
+    if rt_priority is not None:
+        cmd += ["--rt-priority", str(rt_priority)]
     with Children() as children:
         t0 = time.monotonic_ns()
         child = children.start(f"run {clock}", cmd, env=env)
-        sampler = (
-            SchedSampler(child.popen.pid, fifo=("master", "slave") if fifo else ())
-            if clock == "realtime"
-            else None
-        )
+        sampler = SchedSampler(child.popen.pid) if clock == "realtime" else None
         with sampler if sampler is not None else contextlib.nullcontext():
             code = child.popen.wait(duration * 5 + 120)
         t1 = time.monotonic_ns()
@@ -548,24 +489,31 @@ def print_site_table(metrics: dict[str, Any]) -> None:
 
 
 def realtime_run(
-    args: argparse.Namespace, work: Path, name: str, fifo: bool, explain: bool
+    args: argparse.Namespace, work: Path, name: str, rt_priority: int | None, explain: bool
 ) -> dict[str, Any]:
-    """One instrumented realtime `telerehab run`: its per-site figures, then (explain) every
-    stall matched with flush, GC and schedstat."""
+    """One instrumented realtime `telerehab run` (`--rt-priority`: None, the default): its
+    per-site figures, then every stall matched with flush, GC and schedstat (explain: with
+    the legend)."""
     run_dir, instr = work / name, work / f"{name}-instr"
     with CpuSampler() as cpu:
-        run = run_cli(run_dir, "realtime", args.duration, instr, calls=False, fifo=fifo)
+        run = run_cli(
+            run_dir, "realtime", args.duration, instr, calls=False, rt_priority=rt_priority
+        )
     wall, sched = run.wall_s, run.sched
     if sched is None:
         raise RuntimeError("no schedstat samples")
     metrics = json.loads((run_dir / "metrics.json").read_text())
     inst = read_instrumentation(instr)
     cpu_series = cpu.series()
-    policy = f"; policy set: {sched.fifo_result}" if fifo else ""
-    print(f"wall {wall:.1f} s (command); {cpu.report()}{policy}")
-    res: dict[str, Any] = {"wall_s": wall, "cpu": cpu.report(), "sites": {}}
-    if fifo:
-        res["policy"] = sched.fifo_result
+    policy = ", ".join(f"{r} {sched.policy.get(r, '?')}" for r in ("master", "slave", "netem"))
+    print(f"wall {wall:.1f} s (command); {cpu.report()}")
+    print(f"main (loop) threads' scheduling policy: {policy}")
+    res: dict[str, Any] = {
+        "wall_s": wall,
+        "cpu": cpu.report(),
+        "policy": dict(sched.policy),
+        "sites": {},
+    }
     timings = {r: load_timing(run_dir / r / f"{r}_timing.parquet") for r in ("master", "slave")}
     runs = {r: stall_runs(timings[r]) for r in timings}
     print_site_table(metrics)
@@ -689,21 +637,35 @@ def realtime_run(
     return res
 
 
+def default_rt_priority() -> int:
+    """`telerehab run`'s default --rt-priority."""
+    from common.launcher import LaunchOptions
+
+    return int(LaunchOptions.__dataclass_fields__["rt_priority"].default)
+
+
 def part_realtime(args: argparse.Namespace, work: Path, out: dict[str, Any]) -> None:
     print(
         "== realtime: python -m common.cli run --clock realtime "
-        f"--duration {args.duration:g} --quiet --no-figures"
+        f"--duration {args.duration:g} --quiet --no-figures (default --rt-priority "
+        f"{default_rt_priority()}: the loop threads in SCHED_FIFO)"
     )
-    out["realtime"] = realtime_run(args, work, "realtime", fifo=False, explain=True)
-    if args.no_fifo_run:
+    out["realtime"] = realtime_run(args, work, "realtime", rt_priority=None, explain=True)
+    if args.no_rt0_run:
         return
     print()
-    print(
-        "== the same run, each site's main thread put in SCHED_FIFO (priority "
-        f"{FIFO_PRIORITY}) by this script as soon as the process appears (the threads it "
-        "starts later inherit it)"
-    )
-    out["realtime_fifo"] = realtime_run(args, work, "realtime-fifo", fifo=True, explain=False)
+    print("== the same run with --rt-priority 0: every process on the normal scheduler")
+    out["realtime_rt0"] = realtime_run(args, work, "realtime-rt0", rt_priority=0, explain=False)
+    print()
+    print("A/B, default --rt-priority vs --rt-priority 0 (same script, one after the other):")
+    for role in ("master", "slave"):
+        a, b = (out[k]["sites"][role] for k in ("realtime", "realtime_rt0"))
+        print(
+            f"  {role}: miss rate {100 * a['deadline_miss_rate']:.3f} % vs "
+            f"{100 * b['deadline_miss_rate']:.3f} %, jitter p99 "
+            f"{a['period_jitter_us']['p99']:.0f} vs {b['period_jitter_us']['p99']:.0f} µs, "
+            f"stalls {a['stall_count']} vs {b['stall_count']}"
+        )
 
 
 # --------------------------------------------------------------------------- loops
@@ -713,7 +675,9 @@ def loop_worker(args: argparse.Namespace) -> int:
     """One stand-alone 1 kHz loop of the master's realtime tick; prints one JSON line."""
     import queue
 
-    from common.clock import Pacer, TickTiming
+    import pyarrow as pa
+
+    from common.clock import Pacer, TickTiming, make_realtime
     from common.config import load_config
     from common.protocol import SlaveState, encode
     from common.site import make_core
@@ -735,6 +699,8 @@ def loop_worker(args: argparse.Namespace) -> int:
     cfg = load_config(None, [f"run.duration_s={seconds + 1.0}"])
     core = make_core(cfg, "master", time.time_ns())
     tmp = Path(tempfile.mkdtemp(prefix="bench-loop-"))
+    # the trace is written with pyarrow's system allocator, as Site._run sets it
+    pa.set_memory_pool(pa.system_memory_pool())
     trace = TraceFile(tmp / "master", core.trace.columns) if flush_on else None
     inbox: queue.SimpleQueue[bytes] = queue.SimpleQueue()
     session = pub = None
@@ -768,10 +734,10 @@ def loop_worker(args: argparse.Namespace) -> int:
             g_dur.append(time.monotonic_ns() - t0[0])
             g_gen.append(info["generation"])
 
-    if "fifo" in mods:
-        # the loop's thread (only it: Zenoh's threads keep their policy) in SCHED_FIFO, so
-        # that a wake-up preempts every normal task; needs root or CAP_SYS_NICE
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+    # the loop's thread (only it: Zenoh's threads keep their policy) in SCHED_FIFO, as
+    # Site._run_realtime does with --rt-priority, so that a wake-up preempts every normal task
+    if "fifo" in mods and not make_realtime(default_rt_priority()):
+        raise SystemExit(f"{variant}: SCHED_FIFO refused (needs root or CAP_SYS_NICE)")
     if "gc.disable" in mods:
         gc.disable()
     elif "gc.freeze" in mods:
@@ -1021,10 +987,11 @@ def critical_path(inst: dict[str, dict[str, Any]], n_ticks: int) -> dict[str, di
     """Split each lockstep tick period along its critical path, from the instrumented calls.
 
     Tick k's two state arrivals at the relay are its `_lockstep_arrival` calls 2k and 2k+1
-    (they run one at a time, under its lock); the second one forwards and grants. Site S's
-    `on_grant` call k starts when grant k arrives and ends after S stepped and published
-    tick k+1. The site that finished later is on the path, so
-    period = down + site + up + relay, exactly, per tick."""
+    (they run one at a time, under its lock); the second one pops what the channels deliver
+    and puts both grants, the states inside. Site S's `on_grant` call k starts when grant k
+    arrives and ends after S applied its states, stepped and published tick k+1. The site
+    that finished later is on the path, so period = down + site + up + relay, exactly, per
+    tick."""
     try:
         arr = inst["netem"]["calls"]["lockstep_arrival"]
         grants = {r: inst[r]["calls"]["on_grant"] for r in ("master", "slave")}
@@ -1066,50 +1033,45 @@ def traces_equal(a: Path, b: Path) -> bool:
 
 def part_lockstep(args: argparse.Namespace, work: Path, out: dict[str, Any]) -> None:
     print(f"== lockstep: python -m common.cli run --clock lockstep --duration {args.duration:g}")
-    res: dict[str, Any] = {"plain": [], "bundled": []}
-    # plain and the one-message-per-site prototype, alternated, each in the same conditions
+    res: dict[str, Any] = {"runs": []}
+    first = work / "lockstep-0"
     for i in range(args.lockstep_repeats):
-        for kind in ("plain", "bundled"):
-            folder = work / f"lockstep-{kind}-{i}"
-            instr = work / f"lockstep-{kind}-{i}-instr" if kind == "bundled" else None
-            with CpuSampler() as cpu:
-                run = run_cli(
-                    folder, "lockstep", args.duration, instr, calls=False, bundle=kind == "bundled"
-                )
-            m = json.loads((folder / "metrics.json").read_text())["timing"]
-            entry = {
-                "command_wall_s": run.wall_s,
-                "launcher_wall_s": m["wall_s"],
-                "real_time_factor": m["real_time_factor"],
-                "site_wall_s": {r: m["sites"][r]["wall_s"] for r in ("master", "slave")},
-                "cpu": cpu.report(),
-            }
-            if kind == "bundled":
-                entry["traces_equal_plain"] = traces_equal(work / f"lockstep-plain-{i}", folder)
-            res[kind].append(entry)
-            what = "plain" if kind == "plain" else "prototype: grant + states in one message"
-            extra = (
-                f"; traces identical to plain: {entry['traces_equal_plain']}"
-                if kind == "bundled"
-                else ""
-            )
-            print(
-                f"{what}: command wall {run.wall_s:.2f} s, launcher wall {m['wall_s']:.2f} s, "
-                f"real-time factor {m['real_time_factor']:.2f}x{extra}"
-            )
-            print(f"  {cpu.report()}")
-    rtf = [e["real_time_factor"] for e in res["plain"]]
-    print(
-        f"real-time factor (plain): {', '.join(f'{x:.2f}' for x in rtf)} "
-        f"(target >= {TARGET_RTF:g}x: {'met' if min(rtf) >= TARGET_RTF else 'NOT met'})"
-    )
+        folder = work / f"lockstep-{i}"
+        with CpuSampler() as cpu:
+            run = run_cli(folder, "lockstep", args.duration, None, calls=False)
+        m = json.loads((folder / "metrics.json").read_text())["timing"]
+        entry = {
+            "command_wall_s": run.wall_s,
+            "launcher_wall_s": m["wall_s"],
+            "real_time_factor": m["real_time_factor"],
+            "site_wall_s": {r: m["sites"][r]["wall_s"] for r in ("master", "slave")},
+            "cpu": cpu.report(),
+        }
+        if i > 0:
+            entry["traces_equal_first"] = traces_equal(first, folder)
+        res["runs"].append(entry)
+        extra = f"; traces identical to run 1: {entry['traces_equal_first']}" if i > 0 else ""
+        print(
+            f"run {i + 1}: command wall {run.wall_s:.2f} s, launcher wall {m['wall_s']:.2f} s, "
+            f"real-time factor {m['real_time_factor']:.2f}x{extra}"
+        )
+        print(f"  {cpu.report()}")
+    rtf = [e["real_time_factor"] for e in res["runs"]]
+    if rtf:
+        print(
+            f"real-time factor: {', '.join(f'{x:.2f}' for x in rtf)} "
+            f"(target >= {TARGET_RTF:g}x: {'met' if min(rtf) >= TARGET_RTF else 'NOT met'})"
+        )
     instr = work / "lockstep-instr"
     run2 = run_cli(work / "lockstep-calls", "lockstep", args.duration, instr, calls=True)
     wall2 = run2.wall_s
     m2 = json.loads((work / "lockstep-calls" / "metrics.json").read_text())["timing"]
     inst = read_instrumentation(instr)
+    same = traces_equal(first, work / "lockstep-calls") if rtf else None
     print(
-        f"instrumented: command wall {wall2:.2f} s, real-time factor {m2['real_time_factor']:.2f}x"
+        f"instrumented: command wall {wall2:.2f} s, real-time factor "
+        f"{m2['real_time_factor']:.2f}x"
+        + (f"; traces identical to run 1: {same}" if same is not None else "")
     )
     n_ticks = round(args.duration * 1000)
     # the tick loop: from the relay's first to its last tick arrival
@@ -1163,14 +1125,16 @@ def part_lockstep(args: argparse.Namespace, work: Path, out: dict[str, Any]) -> 
     if path:
         print(
             "  critical path per tick (median [p90] µs; one clock for all processes): the relay "
-            "sends the grants of tick k → the later site's grant callback starts (down: hop + "
-            "its on_data) → it steps and publishes tick k+1 (site) → the relay's callback for "
-            "that state starts (up: hop) → the relay forwards and grants (relay):"
+            "sends the grants of tick k, the states inside → the later site's grant callback "
+            "starts (down: the hop) → it applies the states, steps and publishes tick k+1 "
+            "(site) → the relay's callback for that state starts (up: the hop) → the relay "
+            "pops what its channels deliver and grants (relay):"
         )
         print("    " + ", ".join(f"{k} {v['p50']:.0f} [{v['p90']:.0f}]" for k, v in path.items()))
     res["instrumented"] = {
         "command_wall_s": wall2,
         "real_time_factor": m2["real_time_factor"],
+        "traces_equal_first": same,
         "breakdown": breakdown,
         "critical_path_us": path,
     }

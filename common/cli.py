@@ -11,7 +11,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from common.cli_common import ENV_KEY, add_config_args, resolve_config
+from common.cli_common import ENV_KEY, add_config_args, add_set_arg, resolve_config
 from common.errors import ConfigError, TelerehabError, TransportError
 
 log = logging.getLogger("telerehab")
@@ -271,6 +271,16 @@ def _cmd_keygen(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_rerun_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--rerun",
+        default="save",
+        metavar="SPEC",
+        help="Rerun recording: save (OUT/run.rrd, default), off, spawn, connect[=URL], "
+        "serve[=PORT], save=PATH.rrd",
+    )
+
+
 def _add_endpoint_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--session", default="default", metavar="NAME", help="session (default: %(default)s)"
@@ -329,13 +339,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--no-ablation", action="store_true", help="skip the in-process RBF-off comparison run"
     )
-    p.add_argument(
-        "--rerun",
-        default="save",
-        metavar="SPEC",
-        help="Rerun recording: save (OUT/run.rrd, default), off, spawn, connect[=URL], "
-        "serve[=PORT], save=PATH.rrd",
-    )
+    _add_rerun_arg(p)
     p.set_defaults(func=_cmd_reproduce)
 
     p = sub.add_parser(
@@ -379,13 +383,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--quiet", action="store_true", help="no live status table")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
-    p.add_argument(
-        "--rerun",
-        default="save",
-        metavar="SPEC",
-        help="Rerun recording: save (OUT/run.rrd, default), off, spawn, connect[=URL], "
-        "serve[=PORT], save=PATH.rrd",
-    )
+    _add_rerun_arg(p)
     p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser(
@@ -408,14 +406,7 @@ def build_parser() -> argparse.ArgumentParser:
     csub = p.add_subparsers(dest="config_command", required=True, metavar="ACTION")
     ps = csub.add_parser("show", help="print the resolved config as TOML")
     ps.add_argument("file", nargs="?", help="TOML config file (defaults: the SPEC's)")
-    ps.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override one setting, e.g. --set master.gamma=0.1 (repeatable)",
-    )
+    add_set_arg(ps)
     ps.add_argument("--json", action="store_true", help="print JSON instead of TOML")
     ps.set_defaults(func=_cmd_config_show)
 

@@ -14,9 +14,8 @@ from common.transport import ZenohOptions
 ENV_KEY = "TELEREHAB_KEY"
 
 
-def add_config_args(p: argparse.ArgumentParser) -> None:
-    """--config, --set, --duration, --seed."""
-    p.add_argument("--config", metavar="FILE", help="TOML config file (defaults: the SPEC's)")
+def add_set_arg(p: argparse.ArgumentParser) -> None:
+    """--set KEY=VALUE (repeatable)."""
     p.add_argument(
         "--set",
         dest="overrides",
@@ -25,6 +24,12 @@ def add_config_args(p: argparse.ArgumentParser) -> None:
         metavar="KEY=VALUE",
         help="override one setting, e.g. --set master.gamma=0.1 (repeatable)",
     )
+
+
+def add_config_args(p: argparse.ArgumentParser) -> None:
+    """--config, --set, --duration, --seed."""
+    p.add_argument("--config", metavar="FILE", help="TOML config file (defaults: the SPEC's)")
+    add_set_arg(p)
     p.add_argument("--duration", type=float, metavar="S", help="simulated duration [s]")
     p.add_argument("--seed", type=int, metavar="N", help="seed of every random choice")
 

@@ -103,6 +103,18 @@ UNSTABLE_FORCE_N = 100.0
 UNSTABLE_REACH_M = 3.0
 
 
+def channel_energy(m: Columns, s: Columns, dt: float) -> np.ndarray:
+    """E(t) = ∫ (-f_r·ẋ_M + f_e·ẋ_cmd) dt [J], the energy the network link holds, per tick."""
+    n = min(len(m["t_s"]), len(s["t_s"]))
+    power = (
+        -(m["fr_x_N"][:n] * m["dx_mps"][:n] + m["fr_y_N"][:n] * m["dy_mps"][:n])
+        + s["fe_x_N"][:n] * s["dxcmd_x_mps"][:n]
+        + s["fe_y_N"][:n] * s["dxcmd_y_mps"][:n]
+    )
+    with np.errstate(all="ignore"):
+        return np.cumsum(power) * dt
+
+
 def coupling_metrics(m: Columns, s: Columns, dt: float, mode: str) -> dict[str, Any]:
     """Energy the network link creates, force-reflection error, and stability.
 
@@ -114,13 +126,8 @@ def coupling_metrics(m: Columns, s: Columns, dt: float, mode: str) -> dict[str, 
     n = min(len(m["t_s"]), len(s["t_s"]))
     fr_x, fr_y = m["fr_x_N"][:n], m["fr_y_N"][:n]
     fe_x, fe_y = s["fe_x_N"][:n], s["fe_y_N"][:n]
-    power = (
-        -(fr_x * m["dx_mps"][:n] + fr_y * m["dy_mps"][:n])
-        + fe_x * s["dxcmd_x_mps"][:n]
-        + fe_y * s["dxcmd_y_mps"][:n]
-    )
+    energy = channel_energy(m, s, dt)
     with np.errstate(all="ignore"):
-        energy = np.cumsum(power) * dt
         force = np.hypot(s["fe_x_N"], s["fe_y_N"])
         reach = np.hypot(s["xs_x_m"], s["xs_y_m"])
         bad = ~np.isfinite(force) | ~np.isfinite(reach) | (force > UNSTABLE_FORCE_N)

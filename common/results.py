@@ -36,6 +36,14 @@ def write_outputs(
         config_to_toml(config_from_dict(metrics["config"])), encoding="utf-8"
     )
     table = merge_site_tables(master, slave)
+    if metrics["config"]["bilateral"]["mode"] != "off":
+        # the energy the network link holds over the run, for the bilateral couplings
+        from common.metrics import channel_energy
+
+        cols = {t: {n: tab.column(n).to_numpy() for n in tab.column_names} for t, tab in
+                (("m", master), ("s", slave))}  # fmt: skip
+        energy = channel_energy(cols["m"], cols["s"], metrics["config"]["run"]["dt_s"])
+        table = table.append_column("link.channel_energy_J", pa.array(energy[: table.num_rows]))
     pq.write_table(table, out_dir / TRACES_FILE, compression="zstd")
     written: dict[str, Any] = {"traces": str(out_dir / TRACES_FILE)}
     if figures:
