@@ -128,4 +128,7 @@ def run_inproc(cfg: Config, trajectory: Trajectory | None = None) -> RunResult:
             master.receive(payload, now, attachment)
         master.step()
         slave.step()
+    # the end of a run: the slave brakes where it is, as the slave site does
+    slave.supervisor.finish(slave.t)
+    slave.safety = slave.supervisor.state
     return RunResult(cfg, master, slave, channels, time.perf_counter() - start)

@@ -335,3 +335,25 @@ def test_a_sweep_row_gives_the_same_metrics_in_process_and_over_zenoh(tmp_path: 
     inproc.pop("wall_s")
     zenoh.pop("wall_s")
     assert zenoh == inproc
+
+
+def test_reproduce_over_zenoh_gives_the_metrics_of_inproc(tmp_path: Path) -> None:
+    """The acceptance check of the main job, on a short run: `telerehab reproduce` (three
+    processes, lockstep) and `--transport inproc` write the same metrics and traces."""
+    outs = {}
+    for transport in ("zenoh", "inproc"):
+        out = tmp_path / transport
+        done = subprocess.run(
+            [sys.executable, "-m", "common.cli", "reproduce", "--transport", transport,
+             "--duration", "2", "--no-figures", "--no-ablation", "--rerun", "off",
+             "--out", str(out)],
+            capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+        assert done.returncode == 0, done.stderr
+        outs[transport] = json.loads((out / "metrics.json").read_text())
+    for section in ("master", "slave", "network", "coupling", "config"):
+        assert outs["zenoh"][section] == outs["inproc"][section], section
+    assert outs["zenoh"]["run"]["transport"] == "zenoh"
+    a = pq.read_table(tmp_path / "zenoh" / "traces.parquet")
+    b = pq.read_table(tmp_path / "inproc" / "traces.parquet")
+    assert a.equals(b)

@@ -167,4 +167,5 @@ def test_before_the_first_sample_the_slave_waits_instead_of_holding() -> None:
     states = [SAFETY_STATES[int(v)] for v in tr["safety"]]
     assert set(states[:80]) == {"DEGRADED"} and set(states[81:]) == {"RUN"}
     assert np.all(tr["xs_x_m"][:80] == tr["xs_x_m"][0])
-    assert [t.reason for t in s.supervisor.transitions] == ["waiting for the master", "link fresh"]
+    reasons = [t.reason for t in s.supervisor.transitions]
+    assert reasons == ["waiting for the master", "link fresh", "end of run"]
