@@ -5,9 +5,9 @@ their ticks and writes what they recorded. Each tick is the same three calls as 
 in-process engine: `outgoing` (publish the state at t_k), deliver the peer's samples due
 by t_k (`receive`), `step`. What "due by t_k" means depends on the clock:
 
-- lockstep via the relay: the relay grants tick k once it has both sites' tick-k states and
-  has forwarded what its channel model delivers at t_k; the grant carries how many messages
-  it has forwarded to this site so far, and the site waits until it has them all.
+- lockstep via the relay: the relay grants tick k once it has both sites' tick-k states;
+  the grant carries the states its channel model delivers to this site at t_k (one message
+  per site per tick), which the site applies before it steps.
 - lockstep direct: a perfect link; each site waits for the peer's tick-k state.
 - realtime: tick k runs at epoch + k·dt on the wall clock; whatever has arrived is applied.
 """
@@ -103,13 +103,6 @@ class _Stop:
 
         signal.signal(signal.SIGINT, handler)
         signal.signal(signal.SIGTERM, handler)
-
-
-def start_state_of(core: Any) -> tuple[float, float, float, float]:
-    """The joint state a site's arm started in (the slave's from its start pose)."""
-    from master_site.core import start_state
-
-    return start_state(core.cfg, load_trajectory(core.cfg))
 
 
 def make_core(cfg: Config, role: Role, boot_ns: int) -> Any:
@@ -267,8 +260,9 @@ class Site:
         if not spec.enabled:
             return
         cfg = self.cfg
-        x0, y0 = self.core.arm.fk(*start_state_of(self.core)[:2])
-        rest = cfg.patient.rest_m if cfg.patient.rest_m is not None else (x0, y0)
+        core = self.core
+        # the patient's rest point; the master, before its first tick, is at the start pose
+        rest = getattr(core, "patient_rest", None) or core.arm.fk(core.state[0], core.state[1])
         self._viz = RerunLogger(
             spec,
             role=self.role,
@@ -567,9 +561,9 @@ class _Lockstep:
     """Lockstep ticks driven from the Zenoh callbacks, with no thread hand-off per tick.
 
     Tick k: publish the state at t_k; then, via the relay, wait for the grant of tick k and
-    for as many delivered messages as it counts; direct, wait for the peer's tick-k state;
-    then step. Every message is applied at t_k = k·dt, as the in-process engine does. The
-    callbacks of both subscribers take one lock, so the core is never entered twice.
+    apply the states it carries (its running count must match); direct, wait for the peer's
+    tick-k state; then step. Every message is applied at t_k = k·dt, as the in-process engine
+    does. The callbacks take one lock, so the core is never entered twice.
     """
 
     def __init__(
