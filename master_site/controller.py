@@ -137,4 +137,3 @@ class HjiRbfController:
                 W1[j] = w
                 norm1 += w * w
         return ControlOutput(tau1, tau2, u1, u2, ws1, ws2, math.sqrt(norm0 + norm1))
-
