@@ -96,6 +96,10 @@ class TickTiming:
     def __len__(self) -> int:
         return len(self._start)
 
+    def starts(self, lo: int, hi: int) -> np.ndarray:
+        """Start times of ticks lo..hi-1 [ns, monotonic] (what the loop needs, not all)."""
+        return np.array(self._start[lo:hi], dtype=np.int64)
+
     def arrays(self) -> dict[str, np.ndarray]:
         """start, end and deadline of every tick [ns, monotonic]."""
         n = len(self._start)

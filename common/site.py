@@ -286,7 +286,7 @@ class Site:
         if rows:
             cols = columns_from_rows(rows, self.core.trace.columns)
             if self.timing is not None:
-                started = self.timing.arrays()["start_ns"][start : start + len(rows)]
+                started = self.timing.starts(start, start + len(rows))
                 if len(started) == len(rows):
                     cols["wall_ns"] = started + self._wall_offset_ns
             viz.log_rows(self.role, cols, defer=defer)
