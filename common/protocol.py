@@ -593,22 +593,29 @@ class Inbox:
 
     def offer(self, payload: bytes, now_ns: int, attachment: bytes | None = None) -> bool:
         """Take one payload; True when it became the newest sample."""
-        self.arrived += 1
+        return self.offer_record(self.check(payload, attachment), now_ns)
+
+    def check(self, payload: bytes, attachment: bytes | None = None) -> Any:
+        """Authenticate and decode one payload without taking it: its record, or the
+        ProtocolError it is dropped for. It touches no counter: a receiving thread checks
+        while the control thread takes (`offer_record`)."""
         try:
             ids = self._verify(payload, attachment) if self._verify is not None else None
             msg = decode(payload, self._record)
         except ProtocolError as exc:
-            self.drops[exc.reason] += 1
-            return False
+            return exc
         if ids is not None and ids != (msg.boot, msg.seq):
-            self.drops["auth_mismatch"] += 1
-            return False
-        return self._take(msg, now_ns)
+            return ProtocolError("auth_mismatch", f"signed {ids}, carries {(msg.boot, msg.seq)}")
+        return msg
 
     def offer_record(self, msg: Any, now_ns: int) -> bool:
-        """Take one record that never crossed a wire (the in-process engine's, made by the
-        peer core itself: nothing to decode or authenticate); otherwise exactly `offer`."""
+        """Take one checked payload (`check`: a record or the error it is dropped for) or a
+        record that never crossed a wire (the in-process engine's, made by the peer core
+        itself); `offer` is exactly `offer_record(check(payload))`."""
         self.arrived += 1
+        if isinstance(msg, ProtocolError):
+            self.drops[msg.reason] += 1
+            return False
         return self._take(msg, now_ns)
 
     def _take(self, msg: Any, now_ns: int) -> bool:

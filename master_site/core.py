@@ -117,7 +117,9 @@ class MasterCore:
             self._fresh_k = self.k
 
     def receive_record(self, msg: Any, now_ns: int) -> None:
-        """Offer one delivered record that never crossed a wire (the in-process engine)."""
+        """Offer one delivered record: checked on a receiving thread (`Inbox.check`: the
+        record or why it is dropped), or one that never crossed a wire (the in-process
+        engine)."""
         if self.inbox.offer_record(msg, now_ns):
             self._fresh_k = self.k
 

@@ -67,6 +67,11 @@ SYNC_TIMEOUT_S = 5.0
 # the GIL is handed between threads at least this often [s] (CPython's default is 5 ms, a
 # whole control tick longer than the chores need)
 SWITCH_INTERVAL_S = 0.0002
+# the pacer spins this long before each deadline [ns]: in SCHED_FIFO the sleep wakes on time
+# (wake-up p99 ~90 µs with 100 µs of spin, measured on this VM) and every 100 µs less spin is
+# 10 % of a CPU more for the other processes; the normal scheduler wakes later
+FIFO_SPIN_NS = 100_000
+SPIN_NS = 300_000
 
 
 class SiteCore(Protocol):
@@ -90,8 +95,16 @@ class SiteCore(Protocol):
         """The state at t_k as a payload."""
         ...
 
+    def state_record(self, send_ns: int) -> Any:
+        """The state at t_k as a record (what `outgoing` encodes)."""
+        ...
+
     def receive(self, payload: bytes, now_ns: int, attachment: bytes | None = None) -> None:
         """Offer one delivered payload of the peer."""
+        ...
+
+    def receive_record(self, msg: Any, now_ns: int) -> None:
+        """Offer one payload of the peer already checked (`Inbox.check`)."""
         ...
 
     def step(self) -> None:
@@ -175,8 +188,9 @@ class Site:
         self.role, self.peer = core.role, core.peer
         self.keys = Keys(opts.session)
         self._stop = StopFlag(stop)
-        # (kind, payload, attachment, arrival wall clock [ns]) from the Zenoh threads
-        self._inbox: queue.SimpleQueue[tuple[str, bytes, bytes | None, int]] = queue.SimpleQueue()
+        # from the Zenoh threads: ("d", the peer's sample checked (`Inbox.check`: its record
+        # or why it is dropped), arrival wall clock [ns]) or ("s", a start payload, arrival)
+        self._inbox: queue.SimpleQueue[tuple[str, Any, int]] = queue.SimpleQueue()
         self._out_key = self.keys.outbound(self.role)
         self._in_key = self.keys.inbound(self.role, opts.direct)
         # keys, the start handshake and every control-plane check (control_auth.py)
@@ -206,7 +220,9 @@ class Site:
             self._lockstep.on_data(payload, attachment)
             return
         # stamped on arrival: the latency is the link's, not the wait for the next tick
-        self._inbox.put(("d", payload, attachment, time.time_ns()))
+        arrived = time.time_ns()
+        # authenticated and decoded here, off the control thread, which only takes it
+        self._inbox.put(("d", self.core.inbox.check(payload, attachment), arrived))
 
     def _on_grant(self, sample: zenoh.Sample) -> None:
         if self._lockstep is not None:
@@ -220,19 +236,21 @@ class Site:
         payload = sample.payload.to_bytes()
         # a forged, replayed or malformed start is counted and dropped here
         if self._auth.check_start(payload, att.to_bytes() if att is not None else None):
-            self._inbox.put(("s", payload, None, time.time_ns()))
+            self._inbox.put(("s", payload, time.time_ns()))
 
     # -- what a tick does besides the core's three calls -------------------------------------
 
+    def state_message(self, record: Any) -> tuple[bytes, bytes | None]:
+        """A state record of the core as a payload, and its signature (None without a
+        session key)."""
+        payload = encode(record)
+        if self._signer is None:
+            return payload, None
+        return payload, self._signer.attachment(self._out_key, record.boot, record.seq, payload)
+
     def publish_state(self, pub: zenoh.Publisher, send_ns: int) -> None:
         """Put the core's state of this tick, signed when the session has a key."""
-        core = self.core
-        payload = core.outgoing(send_ns)
-        if self._signer is not None:
-            att = self._signer.attachment(self._out_key, core.boot_ns, core.k, payload)
-            pub.put(payload, attachment=att)
-        else:
-            pub.put(payload)
+        put(pub, *self.state_message(self.core.state_record(send_ns)))
 
     def publish_status(self, pub: zenoh.Publisher, **extra: Any) -> None:
         """The low-rate status message (docs/PROTOCOL.md)."""
@@ -428,7 +446,7 @@ class Site:
             if self._stop.is_set():
                 raise Stopped
             try:
-                kind, payload, att, arrived = self._inbox.get(timeout=0.1)
+                kind, item, arrived = self._inbox.get(timeout=0.1)
             except queue.Empty:
                 if time.monotonic() > deadline:
                     raise TransportError(
@@ -436,10 +454,9 @@ class Site:
                     ) from None
                 continue
             if kind == "s":
-                start = decode(payload, Start)
+                start = decode(item, Start)
                 break
-            if kind == "d":
-                self.core.receive(payload, arrived, att)
+            self.core.receive_record(item, arrived)
         local = start.epoch_ns - offset
         now = time.monotonic_ns()
         if not now <= local <= now + 10 * lead_ns:
@@ -458,13 +475,16 @@ class Site:
         chores thread is woken every TELEMETRY_EVERY ticks, after the tick's work."""
         core = self.core
         start_mono = self._wait_start(start_pub, n_ticks)
-        self._status_extra["sched_fifo"] = make_realtime(self.opts.rt_priority)
-        pacer = Pacer(self.cfg.run.dt_ns, start_mono)
+        fifo = self._status_extra["sched_fifo"] = make_realtime(self.opts.rt_priority)
+        pacer = Pacer(self.cfg.run.dt_ns, start_mono, spin_ns=FIFO_SPIN_NS if fifo else SPIN_NS)
         self.timing = timing = TickTiming(pacer)
         chores = self.chores
         assert chores is not None
         sys.setswitchinterval(SWITCH_INTERVAL_S)
         chores.start_thread()
+        sender = _Sender(out_pub, self.role, self.state_message)
+        send = sender.send
+        state_record = core.state_record
         inbox = self._inbox
         stop = self._stop.event
         every = TELEMETRY_EVERY
@@ -476,20 +496,21 @@ class Site:
                 if stop.is_set():
                     raise Stopped
                 begin = pacer.wait(k)
-                self.publish_state(out_pub, wall())
+                send(state_record(wall()))
                 while True:
                     try:
-                        kind, payload, att, arrived = inbox.get_nowait()
+                        kind, item, arrived = inbox.get_nowait()
                     except queue.Empty:
                         break
                     if kind == "d":
-                        core.receive(payload, arrived, att)
+                        core.receive_record(item, arrived)
                         self.received += 1
                 core.step()
                 timing.record(begin, clock())
                 if (k + 1) % every == 0:
                     wake.set()
         finally:
+            sender.stop()
             chores.stop_thread()
 
     # -- outputs ----------------------------------------------------------------------------
@@ -584,6 +605,46 @@ class _Files:
     def latency_ms(self) -> np.ndarray:
         """Every sample's latency [ms], read back."""
         return read_columns(self.latency_stream.stem).column("latency_ms").to_numpy()
+
+
+def put(pub: zenoh.Publisher, payload: bytes, attachment: bytes | None) -> None:
+    if attachment is None:
+        pub.put(payload)
+    else:
+        pub.put(payload, attachment=attachment)
+
+
+class _Sender:
+    """Encodes, signs and puts the control thread's state records from a thread of its own.
+
+    A put writes to the socket in the caller's thread (Zenoh's low-latency transport) and
+    costs 30-200 µs on this kind of VM, mostly the loopback's receive path; it also lets go
+    of the GIL, which another thread may then hold for up to a switch interval before the
+    control thread gets it back. Handed over here, the tick never lets go of the GIL, and
+    the state leaves as soon as the tick's work is done (or after SWITCH_INTERVAL_S)."""
+
+    def __init__(
+        self,
+        pub: zenoh.Publisher,
+        role: str,
+        message: Callable[[Any], tuple[bytes, bytes | None]],
+    ) -> None:
+        self._pub = pub
+        self._message = message
+        self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        self.send = self._queue.put
+        self._thread = threading.Thread(target=self._loop, name=f"{role}-sender", daemon=True)
+        self._thread.start()
+
+    def _loop(self) -> None:
+        pub, get, message = self._pub, self._queue.get, self._message
+        while (record := get()) is not None:
+            put(pub, *message(record))
+
+    def stop(self) -> None:
+        """Send what is queued, then end the thread."""
+        self._queue.put(None)
+        self._thread.join()
 
 
 class _Chores:
