@@ -30,6 +30,9 @@ log = logging.getLogger(__name__)
 MODULES = {"netem": "netem", "master": "master_site", "slave": "slave_site"}
 # the viewer bridge (`telerehab viz`) of a live run with Rerun on
 VIZ = "viz"
+# how long the bridge may take to end by itself after the sites and the relay have exited
+# (its linger of 1 s, then the last batches logged and the recording closed) [s]
+BRIDGE_GRACE_S = 5.0
 
 
 def free_port() -> int:
@@ -254,6 +257,9 @@ class Launch:
         codes = {r: p.popen.wait() for r, p in self.procs.items() if r != VIZ}
         bridge = self.procs.get(VIZ)
         if bridge is not None:
+            # it ends by itself once the sites have left (its linger); asked only if it does not
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                bridge.popen.wait(BRIDGE_GRACE_S)
             if bridge.popen.poll() is None:
                 bridge.popen.send_signal(signal.SIGTERM)
             codes[VIZ] = bridge.popen.wait(timeout_s)

@@ -43,7 +43,14 @@ from common.metrics import percentiles_ms
 from common.protocol import Grant, Inbox, Keys, Start, Telemetry, decode, encode
 from common.traces import TraceBuffer
 from common.trajectory import Trajectory
-from telerehab_runtime.clock import Pacer, TickTiming, make_realtime, timing_summary
+from telerehab_runtime.clock import (
+    Pacer,
+    TickTiming,
+    helper_priority,
+    make_helper_realtime,
+    make_realtime,
+    timing_summary,
+)
 from telerehab_runtime.control_auth import SiteAuth
 from telerehab_runtime.files import load_trajectory, write_metrics
 from telerehab_runtime.lockstep import LockstepWait, StopFlag, Stopped
@@ -207,6 +214,8 @@ class Site:
         self.chores: _Chores | None = None
         self._status_extra: dict[str, Any] = {}
         self._lockstep: _Lockstep | None = None
+        # SCHED_FIFO priority of the threads the realtime loop waits on (0: none)
+        self._helpers_priority = 0
         self._warned = False
         self._made_dirs: list[Path] = []
 
@@ -221,6 +230,7 @@ class Site:
             return
         # stamped on arrival: the latency is the link's, not the wait for the next tick
         arrived = time.time_ns()
+        make_helper_realtime(self._helpers_priority)
         # authenticated and decoded here, off the control thread, which only takes it
         self._inbox.put(("d", self.core.inbox.check(payload, attachment), arrived))
 
@@ -476,13 +486,14 @@ class Site:
         core = self.core
         start_mono = self._wait_start(start_pub, n_ticks)
         fifo = self._status_extra["sched_fifo"] = make_realtime(self.opts.rt_priority)
+        helpers = self._helpers_priority = helper_priority(self.opts.rt_priority) if fifo else 0
         pacer = Pacer(self.cfg.run.dt_ns, start_mono, spin_ns=FIFO_SPIN_NS if fifo else SPIN_NS)
         self.timing = timing = TickTiming(pacer)
         chores = self.chores
         assert chores is not None
         sys.setswitchinterval(SWITCH_INTERVAL_S)
-        chores.start_thread()
-        sender = _Sender(out_pub, self.role, self.state_message)
+        chores.start_thread(helpers)
+        sender = _Sender(out_pub, self.role, self.state_message, helpers)
         send = sender.send
         state_record = core.state_record
         inbox = self._inbox
@@ -628,15 +639,18 @@ class _Sender:
         pub: zenoh.Publisher,
         role: str,
         message: Callable[[Any], tuple[bytes, bytes | None]],
+        priority: int,
     ) -> None:
         self._pub = pub
         self._message = message
+        self._priority = priority
         self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
         self.send = self._queue.put
         self._thread = threading.Thread(target=self._loop, name=f"{role}-sender", daemon=True)
         self._thread.start()
 
     def _loop(self) -> None:
+        make_helper_realtime(self._priority)
         pub, get, message = self._pub, self._queue.get, self._message
         while (record := get()) is not None:
             put(pub, *message(record))
@@ -675,9 +689,11 @@ class _Chores:
         self._columns = tuple(self.core.trace.columns)
         self._wall_offset_ns = time.time_ns() - time.monotonic_ns()
 
-    def start_thread(self) -> None:
-        self._thread = threading.Thread(target=self._loop, name=f"{self.site.role}-chores")
-        self._thread.daemon = True
+    def start_thread(self, priority: int = 0) -> None:
+        """Run the chores on their own thread (SCHED_FIFO at `priority` if not 0)."""
+        self._thread = threading.Thread(
+            target=self._loop, args=(priority,), name=f"{self.site.role}-chores", daemon=True
+        )
         self._thread.start()
 
     def stop_thread(self) -> None:
@@ -687,7 +703,8 @@ class _Chores:
             self._thread.join()
             self._thread = None
 
-    def _loop(self) -> None:
+    def _loop(self, priority: int) -> None:
+        make_helper_realtime(priority)
         while True:
             self.wake.wait()
             self.wake.clear()

@@ -91,6 +91,19 @@ def test_inbox_newest_wins_and_counts_duplicates_and_stale() -> None:
     }  # fmt: skip
 
 
+def test_inbox_check_on_one_thread_offer_on_another() -> None:
+    """A receiving thread checks (no counter moves), the control thread takes what was
+    checked: the same counts as `offer`, a rejection counted under its reason."""
+    inbox = Inbox(MasterState)
+    good, junk = inbox.check(encode(MASTER._replace(seq=5))), inbox.check(b"junk")
+    assert isinstance(good, MasterState) and good.seq == 5
+    assert isinstance(junk, ProtocolError) and junk.reason == "undecodable"
+    assert inbox.counters() == {"arrived": 0, "accepted": 0, "rejected": {}}
+    assert inbox.offer_record(good, 10**7)
+    assert not inbox.offer_record(junk, 10**7)
+    assert inbox.counters() == {"arrived": 2, "accepted": 1, "rejected": {"undecodable": 1}}
+
+
 def test_inbox_drops_samples_older_than_its_limit() -> None:
     inbox = Inbox(MasterState, max_age_ns=50_000_000)
     assert not inbox.offer(encode(MASTER), MASTER.t_send_ns + 60_000_000)
