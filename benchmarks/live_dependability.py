@@ -9,12 +9,18 @@ Cases, each `--runs` times on this machine:
 - `by-hand`: the three programs started as the README's two-host section says (relay, then
   slave and master connecting to it, no `--rt-priority`), then `telerehab merge`;
 - `run+hog`, `by-hand+hog`: the same beside a one-core CPU hog (a busy Python process).
-The baseline, measured in the same run: a bare 1 kHz `Pacer` loop with no work and no Zenoh
-(`baseline` and `baseline+hog`), the floor of this machine's timing.
+Baselines, measured in the same run:
+- a bare 1 kHz `Pacer` loop with no work and no Zenoh, alone for 3 s before each case
+  (`baseline`), the floor of this machine's timing;
+- the same loop as a probe *beside* every run (SCHED_FIFO where permitted, no spin: ~5 % of a
+  CPU): when it wakes more than 1 ms late, the machine stalled. A site's deadline miss that
+  overlaps a probe stall (±1 ms) is counted as the machine's; the rest as the stack's own;
+- the in-process engine's Ĥ at the same duration (the live Ĥ is compared with it).
 
 Per case it prints: unplanned HOLDs (any HOLD before the end of the run), % of slave ticks in
-RUN / DEGRADED / HOLD (worst run and median), deadline-miss rate (worst site of each run),
-period jitter p99, control-thread work p50 / p99, and the processes' RSS at start and end.
+RUN / DEGRADED / HOLD (worst run and median), deadline-miss rate (worst site of each run) with
+the probe's and the share not explained by a machine stall, period jitter p99, control-thread
+work p50 / p99, tick 0 after the command started, Ĥ, and the processes' RSS at start and end.
 `--long-minutes M` adds one `run` of M minutes that samples every process's RSS over time
 (the memory must stay flat after start-up).
 """
@@ -111,6 +117,97 @@ class RssWatch:
         return out
 
 
+PROBE_CODE = """
+import signal, sys, time
+import numpy as np
+from telerehab_runtime.clock import Pacer, make_realtime
+make_realtime(10)
+stop = []
+signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
+pacer = Pacer(1_000_000, time.monotonic_ns() + 10_000_000, spin_ns=0)
+starts = []
+print("probe-ready", flush=True)
+k = 0
+while not stop:
+    starts.append(pacer.wait(k))
+    k += 1
+np.save(sys.argv[1], np.array([pacer.start_ns, *starts], dtype=np.int64))
+"""
+# a probe tick this late [ns] means the machine stalled; a site's miss within PROBE_SLACK_NS
+# of such a stall is the machine's
+PROBE_STALL_NS = 1_000_000
+PROBE_SLACK_NS = 1_000_000
+
+
+class Probe:
+    """A bare 1 kHz loop beside a run: when the machine stalls, it shows."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.popen = subprocess.Popen(
+            [sys.executable, "-c", PROBE_CODE, str(path)],
+            cwd=REPO,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        assert self.popen.stdout is not None
+        line = self.popen.stdout.readline()
+        if not line.startswith("probe-ready"):
+            raise RuntimeError(f"the probe did not start: {line!r}")
+
+    def stop(self) -> dict[str, np.ndarray]:
+        """End it; its tick deadlines and wake-ups [ns, monotonic]."""
+        self.popen.terminate()
+        self.popen.wait(10)
+        a = np.load(self.path)
+        start_ns, starts = int(a[0]), a[1:]
+        deadline = start_ns + np.arange(len(starts), dtype=np.int64) * 1_000_000
+        return {"deadline_ns": deadline, "start_ns": starts}
+
+
+def machine_share(site: dict[str, np.ndarray], probe: dict[str, np.ndarray]) -> dict[str, Any]:
+    """The probe's misses over the site's run, and how many of the site's misses overlap a
+    machine stall (the probe more than PROBE_STALL_NS late, ± PROBE_SLACK_NS)."""
+    period = 1_000_000
+    first, last = site["deadline_ns"][0], site["deadline_ns"][-1]
+    inside = (probe["deadline_ns"] >= first) & (probe["deadline_ns"] <= last)
+    p_late = probe["start_ns"][inside] - probe["deadline_ns"][inside]
+    stalled = p_late > PROBE_STALL_NS
+    s0 = probe["deadline_ns"][inside][stalled] - PROBE_SLACK_NS
+    s1 = probe["start_ns"][inside][stalled] + PROBE_SLACK_NS
+    # one stall is a run of late probe ticks: its worst lateness
+    idx = np.flatnonzero(stalled)
+    runs = np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1) if len(idx) else []
+    stalls_ms = [round(float(p_late[r].max()) / 1e6, 1) for r in runs]
+    missed = site["end_ns"] > site["deadline_ns"] + period
+    a, b = site["deadline_ns"][missed], site["end_ns"][missed]
+    explained = 0
+    if len(s0) and len(a):
+        reach = np.maximum.accumulate(s1)
+        idx = np.searchsorted(s0, b, side="right")  # stalls that begin before the miss ends
+        explained = int(np.sum((idx > 0) & (reach[np.maximum(idx - 1, 0)] >= a)))
+    n_missed = int(missed.sum())
+    return {
+        "probe_miss_rate": float(np.mean(p_late > period)) if len(p_late) else 0.0,
+        "probe_stalls_ms": stalls_ms[:20],
+        "site_misses": n_missed,
+        "site_misses_with_machine_stall": explained,
+        "own_miss_rate": (n_missed - explained) / max(len(missed), 1),
+    }
+
+
+def inproc_H_hat(duration_s: float) -> list[float]:
+    """Ĥ at the end of an in-process run of the same duration (the live runs' reference)."""
+    import dataclasses
+
+    from common.config import Config
+    from telerehab.engine import run_inproc
+
+    cfg = Config()
+    cfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, duration_s=duration_s))
+    return list(run_inproc(cfg).metrics()["slave"]["H_hat_final"])
+
+
 def hog() -> subprocess.Popen[bytes]:
     """One core busy: a Python spin loop."""
     return subprocess.Popen([sys.executable, "-c", "while True: pass"])
@@ -129,7 +226,8 @@ def watch_until_done(
         time.sleep(watch.period_s)
 
 
-def run_case_launcher(out: Path, duration: float, watch: RssWatch) -> None:
+def run_case_launcher(out: Path, duration: float, watch: RssWatch) -> int:
+    """`telerehab run`; returns when it was started [ns, monotonic]."""
     cmd = [
         sys.executable,
         "-m",
@@ -144,15 +242,18 @@ def run_case_launcher(out: Path, duration: float, watch: RssWatch) -> None:
         "--session",
         f"dep{os.getpid()}",
     ]
+    started = time.monotonic_ns()
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     watch_until_done({}, [proc], watch, proc.pid)
     output = proc.stdout.read().decode() if proc.stdout else ""
     if proc.returncode != 0:
         raise RuntimeError(f"telerehab run exited {proc.returncode}:\n{output[-3000:]}")
+    return started
 
 
-def run_case_by_hand(out: Path, duration: float, watch: RssWatch) -> None:
-    """The README's two-host commands, on one host."""
+def run_case_by_hand(out: Path, duration: float, watch: RssWatch) -> int:
+    """The README's two-host commands, on one host; returns when the first was started."""
+    started = time.monotonic_ns()
     port = free_tcp_port()
     ep = f"tcp/127.0.0.1:{port}"
     session = f"hand{os.getpid()}"
@@ -193,10 +294,13 @@ def run_case_by_hand(out: Path, duration: float, watch: RssWatch) -> None:
     )
     if done.returncode != 0:
         raise RuntimeError(f"telerehab merge failed:\n{done.stderr}")
+    return started
 
 
-def figures(out: Path, watch: RssWatch) -> dict[str, Any]:
-    """What one run shows, from its own outputs."""
+def figures(
+    out: Path, watch: RssWatch, started_ns: int, probe: dict[str, np.ndarray] | None
+) -> dict[str, Any]:
+    """What one run shows, from its own outputs (and the probe's ticks beside it)."""
     import pyarrow.parquet as pq
 
     slave = pq.read_table(out / "slave" / "slave.parquet")
@@ -215,8 +319,15 @@ def figures(out: Path, watch: RssWatch) -> dict[str, Any]:
             "work_p99_us": t["work_us"]["p99"],
             "stalls": t["stall_count"],
         }
+        if probe is not None:
+            times = pq.read_table(out / role / f"{role}_timing.parquet")
+            arrays = {c: times.column(c).to_numpy() for c in times.column_names}
+            sites[role].update(machine_share(arrays, probe))
+        if role == "master":
+            tick0_s = (t["tick0_mono_ns"] - started_ns) / 1e9
     h = json.loads((out / "metrics.json").read_text())["slave"]["H_hat_final"]
     return {
+        "tick0_after_start_s": tick0_s,
         "ticks": n,
         "unplanned_holds": len(holds),
         "share": share,
@@ -244,43 +355,64 @@ def bare_pacer(seconds: float) -> dict[str, Any]:
     return {"miss_rate": s["deadline_miss_rate"], "jitter_p99_us": s["period_jitter_us"]["p99"]}
 
 
-def summarise(case: str, runs: list[dict[str, Any]], base: dict[str, Any]) -> dict[str, Any]:
-    worst_miss = [max(s["miss_rate"] for s in r["sites"].values()) for r in runs]
-    jitter = [max(s["jitter_p99_us"] for s in r["sites"].values()) for r in runs]
-    work50 = [max(s["work_p50_us"] for s in r["sites"].values()) for r in runs]
-    work99 = [max(s["work_p99_us"] for s in r["sites"].values()) for r in runs]
+def summarise(
+    case: str, runs: list[dict[str, Any]], base: dict[str, Any], h_ref: list[float]
+) -> dict[str, Any]:
+    def worst_site(key: str) -> list[float]:
+        return [max(s[key] for s in r["sites"].values()) for r in runs]
+
+    worst_miss = worst_site("miss_rate")
+    own_miss = worst_site("own_miss_rate")
+    probe_miss = [max(s["probe_miss_rate"] for s in r["sites"].values()) for r in runs]
+    jitter, work50, work99 = (
+        worst_site("jitter_p99_us"),
+        worst_site("work_p50_us"),
+        worst_site("work_p99_us"),
+    )
     run_share = [r["share"]["RUN"] for r in runs]
     holds = [r["unplanned_holds"] for r in runs]
+    tick0 = [r["tick0_after_start_s"] for r in runs]
+    h_err = [max(abs(h - 2.0) / 2.0 for h in r["H_hat_final"]) for r in runs]
+
+    def spread(x: list[float], scale: float = 1.0) -> dict[str, float]:
+        return {"median": scale * statistics.median(x), "worst": scale * max(x)}
+
     out = {
         "runs": len(runs),
         "runs_with_unplanned_hold": sum(1 for h in holds if h),
         "RUN_pct": {"worst": 100 * min(run_share), "median": 100 * statistics.median(run_share)},
         "DEGRADED_pct_worst": 100 * max(r["share"]["DEGRADED"] for r in runs),
         "HOLD_pct_worst": 100 * max(r["share"]["HOLD"] for r in runs),
-        "miss_rate_pct": {
-            "worst": 100 * max(worst_miss),
-            "median": 100 * statistics.median(worst_miss),
-        },
-        "jitter_p99_us": {"worst": max(jitter), "median": statistics.median(jitter)},
+        "miss_rate_pct": spread(worst_miss, 100),
+        "own_miss_rate_pct": spread(own_miss, 100),
+        "probe_miss_rate_pct": spread(probe_miss, 100),
+        "jitter_p99_us": spread(jitter),
         "work_p50_us_worst": max(work50),
-        "work_p99_us": {"worst": max(work99), "median": statistics.median(work99)},
-        "H_hat_final_worst_rel_err": max(
-            abs(h - 2.0) / 2.0 for r in runs for h in r["H_hat_final"]
-        ),
+        "work_p99_us": spread(work99),
+        "tick0_after_start_s": spread(tick0),
+        "H_hat_final_worst_rel_err": max(h_err),
+        "H_hat_inproc_rel_err": max(abs(h - 2.0) / 2.0 for h in h_ref),
         "rss_mb": runs[-1]["rss_mb"],
         "baseline": base,
         "jitter_ratio_to_baseline": statistics.median(jitter) / max(base["jitter_p99_us"], 1e-9),
     }
+    m, o, pr = out["miss_rate_pct"], out["own_miss_rate_pct"], out["probe_miss_rate_pct"]
     print(
         f"{case:<12} runs {len(runs):>2}  unplanned HOLD in {out['runs_with_unplanned_hold']} "
         f"runs  RUN % worst {out['RUN_pct']['worst']:.2f} median {out['RUN_pct']['median']:.2f}  "
-        f"DEGRADED % worst {out['DEGRADED_pct_worst']:.2f}  misses % worst "
-        f"{out['miss_rate_pct']['worst']:.3f} median {out['miss_rate_pct']['median']:.3f}  "
-        f"jitter p99 µs median {out['jitter_p99_us']['median']:.0f} worst "
+        f"DEGRADED % worst {out['DEGRADED_pct_worst']:.2f}\n"
+        f"             misses % median {m['median']:.3f} worst {m['worst']:.3f}; not during a "
+        f"machine stall: median {o['median']:.3f} worst {o['worst']:.3f}; the probe beside: "
+        f"median {pr['median']:.3f} worst {pr['worst']:.3f} (bare loop alone "
+        f"{100 * base['miss_rate']:.3f})\n"
+        f"             jitter p99 µs median {out['jitter_p99_us']['median']:.0f} worst "
         f"{out['jitter_p99_us']['worst']:.0f} (bare loop {base['jitter_p99_us']:.0f}, ratio "
         f"{out['jitter_ratio_to_baseline']:.1f})  work p50 {out['work_p50_us_worst']:.0f} p99 "
         f"median {out['work_p99_us']['median']:.0f} worst {out['work_p99_us']['worst']:.0f} µs  "
-        f"Ĥ worst error {100 * out['H_hat_final_worst_rel_err']:.1f} %",
+        f"tick 0 after the start s median {out['tick0_after_start_s']['median']:.2f} worst "
+        f"{out['tick0_after_start_s']['worst']:.2f}\n"
+        f"             Ĥ worst error {100 * out['H_hat_final_worst_rel_err']:.1f} % (in process, "
+        f"same duration: {100 * out['H_hat_inproc_rel_err']:.1f} %)",
         flush=True,
     )
     print(
@@ -288,7 +420,29 @@ def summarise(case: str, runs: list[dict[str, Any]], base: dict[str, Any]) -> di
         + ", ".join(f"{r} {a:.0f} -> {b:.0f}" for r, (a, b) in sorted(out["rss_mb"].items())),
         flush=True,
     )
+    for i, r in enumerate(runs):
+        worst = max(r["sites"].values(), key=lambda x: x["miss_rate"])
+        print(
+            f"               run {i}: RUN {100 * r['share']['RUN']:.2f} %, holds "
+            f"{r['unplanned_holds']}, misses {100 * worst['miss_rate']:.3f} % "
+            f"({worst['site_misses_with_machine_stall']} of {worst['site_misses']} during "
+            f"probe stalls {worst['probe_stalls_ms'][:6]} ms), tick 0 "
+            f"{r['tick0_after_start_s']:.2f} s",
+            flush=True,
+        )
     return out
+
+
+def one_run(case: str, out: Path, duration: float, watch: RssWatch) -> dict[str, Any]:
+    probe = Probe(out.with_suffix(".probe.npy"))
+    try:
+        if case.startswith("run"):
+            started = run_case_launcher(out, duration, watch)
+        else:
+            started = run_case_by_hand(out, duration, watch)
+    finally:
+        ticks = probe.stop()
+    return figures(out, watch, started, ticks)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -302,36 +456,40 @@ def main(argv: list[str] | None = None) -> int:
     print(f"machine: {machine_note()}", flush=True)
     results: dict[str, Any] = {"machine": machine_note()}
     work = Path(tempfile.mkdtemp(prefix="live-dep-"))
-    for case in [c.strip() for c in args.cases.split(",") if c.strip()]:
+    cases = [c.strip() for c in args.cases.split(",") if c.strip()]
+    h_ref = inproc_H_hat(args.duration) if cases else []
+    for case in cases:
         hogged = case.endswith("+hog")
         h = hog() if hogged else None
         try:
             base = bare_pacer(3.0)
-            runs = []
-            for i in range(args.runs):
-                out = work / f"{case}-{i}"
-                watch = RssWatch()
-                if case.startswith("run"):
-                    run_case_launcher(out, args.duration, watch)
-                else:
-                    run_case_by_hand(out, args.duration, watch)
-                runs.append(figures(out, watch))
-            results[case] = summarise(case, runs, base)
+            runs = [
+                one_run(case, work / f"{case}-{i}", args.duration, RssWatch())
+                for i in range(args.runs)
+            ]
+            results[case] = summarise(case, runs, base, h_ref)
         finally:
             if h is not None:
                 h.kill()
                 h.wait()
+        if args.json:  # each case as it completes
+            Path(args.json).write_text(json.dumps(results, indent=1, default=float))
     if args.long_minutes > 0:
         out = work / "long"
         watch = RssWatch(period_s=5.0)
-        run_case_launcher(out, args.long_minutes * 60, watch)
-        r = figures(out, watch)
+        r = one_run("run", out, args.long_minutes * 60, watch)
         growth = watch.growth_after(10.0)
         results["long"] = {**r, "rss_growth_after_10s_mb": growth, "rss_samples": watch.samples}
         print(
             f"long run {args.long_minutes:g} min: RSS growth after the first 10 s [MB]: "
             + ", ".join(f"{k} {v:+.1f}" for k, v in sorted(growth.items()))
-            + f"; unplanned HOLDs {r['unplanned_holds']}, RUN {100 * r['share']['RUN']:.2f} %",
+            + f"; unplanned HOLDs {r['unplanned_holds']}, RUN {100 * r['share']['RUN']:.2f} %, "
+            + "misses "
+            + ", ".join(
+                f"{role} {100 * x['miss_rate']:.3f} % ({x['site_misses_with_machine_stall']} of "
+                f"{x['site_misses']} during machine stalls)"
+                for role, x in r["sites"].items()
+            ),
             flush=True,
         )
     if args.json:

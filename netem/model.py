@@ -68,6 +68,8 @@ from dataclasses import dataclass, field
 from statistics import NormalDist
 from typing import Final, Protocol, runtime_checkable
 
+import numpy as np
+
 from common.errors import NetemSpecError
 from common.netem_spec import FourStateLoss, GilbertElliottLoss, NetemSpec, RandomLoss, TraceRow
 
@@ -179,12 +181,16 @@ class ChannelStats:
         """p50, p99 (linear interpolation, as numpy), mean and max latency [ms]; None if empty."""
         if self.latency_count == 0:
             return {"p50": None, "p99": None, "mean": None, "max": None}
-        ordered = sorted(self.latency_samples_ns)
+        mean, top = self.latency_sum_ns / self.latency_count / 1e6, self.latency_max_ns / 1e6
+        if not self.latency_samples_ns:  # a snapshot taken without them (`samples=False`)
+            return {"p50": None, "p99": None, "mean": mean, "max": top}
+        # numpy sorts the (up to 2^21) samples in C; the arithmetic stays on Python ints
+        ordered = np.sort(np.frombuffer(self.latency_samples_ns, dtype=np.int64)).tolist()
         return {
             "p50": _percentile(ordered, 0.50) / 1e6,
             "p99": _percentile(ordered, 0.99) / 1e6,
-            "mean": self.latency_sum_ns / self.latency_count / 1e6,
-            "max": self.latency_max_ns / 1e6,
+            "mean": mean,
+            "max": top,
         }
 
     def as_dict(self) -> dict[str, object]:
@@ -222,6 +228,22 @@ class _LatencyLog:
         self.sum_ns = 0
         self.max_ns = 0
 
+    def recent(self, n: int) -> array[int]:
+        """The last n samples recorded (fewer if the ring holds fewer), oldest first."""
+        held = len(self.samples)
+        n = min(n, held)
+        if n <= 0:
+            return array("q")
+        if held < MAX_LATENCY_SAMPLES:
+            return self.samples[held - n :]
+        end = self.next_slot  # the ring is full: the newest sample is just before next_slot
+        if n <= end:
+            return self.samples[end - n : end]
+        return self.samples[held - (n - end) :] + self.samples[:end]
+
+    def snapshot(self, samples: bool) -> array[int]:
+        return array("q", self.samples) if samples else array("q")
+
     def record(self, latency_ns: int) -> None:
         if len(self.samples) < MAX_LATENCY_SAMPLES:
             self.samples.append(latency_ns)
@@ -257,8 +279,13 @@ class Channel(Protocol):
         """Apply `spec` to new pushes; messages in flight keep their due times."""
         ...
 
-    def stats(self) -> ChannelStats:
-        """A snapshot of the counters."""
+    def stats(self, samples: bool = True) -> ChannelStats:
+        """A snapshot of the counters (`samples=False`: without the latency samples, so
+        without percentiles; a copy of up to 2^21 of them is not for a 10 Hz display)."""
+        ...
+
+    def recent_latency_ns(self, n: int) -> array[int]:
+        """The latencies of the last n messages delivered [ns], oldest first."""
         ...
 
     @property
@@ -363,9 +390,14 @@ class PerfectLink:
             return self._inner.spec
         return self._spec
 
-    def stats(self) -> ChannelStats:
+    def recent_latency_ns(self, n: int) -> array[int]:
         if self._inner is not None:
-            return self._inner.stats()
+            return self._inner.recent_latency_ns(n)
+        return self._latency.recent(n)
+
+    def stats(self, samples: bool = True) -> ChannelStats:
+        if self._inner is not None:
+            return self._inner.stats(samples)
         log = self._latency
         return ChannelStats(
             sent=self._sent,
@@ -375,7 +407,7 @@ class PerfectLink:
             reordered=0,
             corrupted=0,
             in_flight=len(self._queue),
-            latency_samples_ns=array("q", log.samples),
+            latency_samples_ns=log.snapshot(samples),
             latency_count=log.count,
             latency_sum_ns=log.sum_ns,
             latency_max_ns=log.max_ns,
@@ -744,7 +776,10 @@ class NetemChannel:
     def in_flight(self) -> int:
         return len(self._heap)
 
-    def stats(self) -> ChannelStats:
+    def recent_latency_ns(self, n: int) -> array[int]:
+        return self._latency.recent(n)
+
+    def stats(self, samples: bool = True) -> ChannelStats:
         log = self._latency
         return ChannelStats(
             sent=self._sent,
@@ -755,7 +790,7 @@ class NetemChannel:
             reordered=self._reordered,
             corrupted=self._corrupted,
             in_flight=len(self._heap),
-            latency_samples_ns=array("q", log.samples),
+            latency_samples_ns=log.snapshot(samples),
             latency_count=log.count,
             latency_sum_ns=log.sum_ns,
             latency_max_ns=log.max_ns,

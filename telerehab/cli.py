@@ -91,7 +91,6 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 def _cmd_run(args: argparse.Namespace) -> int:
     from common.protocol import DIRECTIONS
     from telerehab.launcher import LaunchOptions, launch_run
-    from telerehab.reproduce import make_console, print_control, print_network
 
     cfg = with_netem_args(resolve_config(args), args)
     opts = LaunchOptions(
@@ -116,6 +115,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
         for d in DIRECTIONS:
             print(f"network {d}: {getattr(cfg.network, d)}", flush=True)
     metrics = launch_run(cfg, opts, {"command": "run", "launched_mono_ns": STARTED_MONO_NS})
+    # (imported only now: what a run's start-up does not need is not in its way)
+    from telerehab.reproduce import make_console, print_control, print_network
+
     console = make_console()
     print_control(metrics, console)
     print_network(metrics, console)

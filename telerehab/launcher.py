@@ -20,7 +20,6 @@ from typing import IO, Any, Literal
 from common.config import Config, config_to_toml
 from common.errors import TelerehabError, TransportError
 from common.protocol import Keys
-from telerehab.merge import merge_run
 from telerehab_runtime.auth import RELAY_ENV_VAR, derive_relay_key, load_key, relay_key_text
 from telerehab_runtime.control_auth import KeyRing
 from telerehab_runtime.transport import READY_PREFIX, check_endpoint
@@ -183,6 +182,7 @@ class Launch:
         # telemetry until the bridge listens)
         roles = ["slave", "master"] if o.direct else ["netem", "master", "slave"]
         if self.bridge:
+            # it joins the session first and imports Rerun after, at a lower priority
             roles.append(VIZ)
         for role in roles:
             self._spawn(role)
@@ -431,6 +431,8 @@ def launch_run(
         **(run_info or {}),
     }
     failed = {r: c for r, c in codes.items() if c != 0}
+    from telerehab.merge import merge_run  # (slow to import: not before the run starts)
+
     try:
         metrics = merge_run(opts.out_dir, wall_s=wall_s, run_info=info, figures=opts.figures)
     except FileNotFoundError:

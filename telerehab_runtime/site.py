@@ -69,6 +69,9 @@ WARN_AFTER_SAMPLES = 100
 TELEMETRY_EVERY = 10
 # telemetry batches held while no viewer listens yet (sent once one does) [batches]
 MAX_TELEMETRY_BACKLOG = 3000
+# held batches sent per chores pass once a viewer listens (the new one included): 4 catch up
+# 3x faster than they are made
+BACKLOG_BATCHES_PER_PASS = 4
 # before leaving, how long a site waits for the viewer bridge to hold its last batch [s]
 SYNC_TIMEOUT_S = 5.0
 # the GIL is handed between threads at least this often [s] (CPython's default is 5 ms, a
@@ -800,14 +803,18 @@ class _Chores:
         if not pub.matching_status.matching:
             del self._backlog[:-MAX_TELEMETRY_BACKLOG]
             return
-        self._flush_backlog()
+        # a bridge that just came gets the held batches a few at a time: all at once, they
+        # queue on the link ahead of the state samples (a 20-60 ms gap at the slave)
+        self._flush_backlog(BACKLOG_BATCHES_PER_PASS)
 
-    def _flush_backlog(self) -> None:
+    def _flush_backlog(self, limit: int | None = None) -> None:
+        """Put the held batches, oldest first: at most `limit` of them (None: all)."""
         pub = self.telemetry_pub
         assert pub is not None
-        for payload in self._backlog:
+        n = len(self._backlog) if limit is None else min(limit, len(self._backlog))
+        for payload in self._backlog[:n]:
             pub.put(payload)
-        self._backlog.clear()
+        del self._backlog[:n]
 
 
 class _Lockstep:

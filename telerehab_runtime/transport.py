@@ -81,6 +81,10 @@ def zenoh_config(opts: ZenohOptions) -> zenoh.Config:
         conf.insert_json5("listen/endpoints", json.dumps(list(opts.listen)))
         conf.insert_json5("connect/endpoints", json.dumps(list(opts.connect)))
         conf.insert_json5("scouting/multicast/enabled", json.dumps(opts.multicast_scouting))
+        if not opts.multicast_scouting:
+            # open() waits this long for scouting to find peers (500 ms for a router): with
+            # explicit endpoints only there is nothing to wait for
+            conf.insert_json5("scouting/delay", "0")
         if opts.connect:
             conf.insert_json5("connect/timeout_ms", str(int(opts.connect_timeout_s * 1000)))
             # processes start together: retry soon (Zenoh's default first retry is 1 s)

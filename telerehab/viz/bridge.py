@@ -66,26 +66,10 @@ class Bridge:
         self.keys = Keys(session)
         self.zenoh_opts = zenoh_opts
         self._stop = StopFlag(stop)
-        # rerun is slow to import: only here
-        from telerehab.viz.logger import ChannelEnergyMeter, RerunLogger, RunKind
-
-        kind = RunKind.from_config(cfg, network=relay, live=True)
-        # the link's energy needs both sites' rows, paired tick by tick as they come
-        self._energy = ChannelEnergyMeter(cfg.run.dt_s) if kind.coupled else None
-        self.viz = RerunLogger(
-            spec,
-            role="viz",
-            session=session,
-            run_id=run_id,
-            wall_clock=True,
-            H_true_kg=cfg.slave.H_true_kg,
-            link_lengths_m=(cfg.arm.r1_m, cfg.arm.r2_m),
-            rest_point_m=patient_rest_point(cfg, load_trajectory(cfg)),
-            split_files=False,
-            kind=kind,
-            # the safety lane and its events from the slave's `safety` column, one per change
-            safety_events_from_rows=True,
-        )
+        self._viewer = (spec, session, run_id, relay)
+        # the recording, opened once the bridge listens (`_open_recording`)
+        self.viz: Any = None
+        self._energy: Any = None
         self._last_row_t: dict[str, float] = {}
         self._last_safety: float | None = None
         self._queue: queue.SimpleQueue[Telemetry] = queue.SimpleQueue()
@@ -104,6 +88,33 @@ class Bridge:
         self._last_log = time.monotonic()
         # the longest the queue of batches waiting to be logged got (falling behind shows here)
         self.max_queue = 0
+
+    def _open_recording(self) -> None:
+        """The Rerun side. Rerun takes ~1 s of CPU to import and start: the bridge joins the
+        session before, so that it joins while the sites start up, not while they tick (its
+        arrival held the link up for 20-60 ms when it came during the run); what arrives
+        meanwhile waits in the queue."""
+        from telerehab.viz.logger import ChannelEnergyMeter, RerunLogger, RunKind
+
+        spec, session, run_id, relay = self._viewer
+        cfg = self.cfg
+        kind = RunKind.from_config(cfg, network=relay, live=True)
+        # the link's energy needs both sites' rows, paired tick by tick as they come
+        self._energy = ChannelEnergyMeter(cfg.run.dt_s) if kind.coupled else None
+        self.viz = RerunLogger(
+            spec,
+            role="viz",
+            session=session,
+            run_id=run_id,
+            wall_clock=True,
+            H_true_kg=cfg.slave.H_true_kg,
+            link_lengths_m=(cfg.arm.r1_m, cfg.arm.r2_m),
+            rest_point_m=patient_rest_point(cfg, load_trajectory(cfg)),
+            split_files=False,
+            kind=kind,
+            # the safety lane and its events from the slave's `safety` column, one per change
+            safety_events_from_rows=True,
+        )
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         payload = sample.payload.to_bytes()
@@ -135,6 +146,7 @@ class Bridge:
             member.session.declare_subscriber(self.keys.telemetry("*"), self._on_sample)
             member.session.declare_queryable(self.keys.telemetry_sync, self._on_sync)
             member.ready(connect=",".join(self.zenoh_opts.connect) or "-")
+            self._open_recording()
             seen: set[str] = set()
             gone_since: float | None = None
             while True:
@@ -156,7 +168,8 @@ class Bridge:
                 else:
                     gone_since = None
             member.leave()
-        self.viz.close()
+        if self.viz is not None:
+            self.viz.close()
         summary = {
             "batches": dict(self.batches),
             "rows": dict(self.rows),

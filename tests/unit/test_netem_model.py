@@ -582,3 +582,31 @@ def test_latency_percentiles_interpolate_like_numpy() -> None:
     latencies_by_index(ch, 100)
     summary = ch.stats().latency_ms()
     assert summary == {"p50": 50.5, "p99": pytest.approx(99.01), "mean": 50.5, "max": 100.0}
+
+
+def test_recent_latencies_across_the_ring_and_a_snapshot_without_samples(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The live figure reads the last n latencies, oldest first, also once the bounded ring
+    has wrapped; a snapshot without samples keeps every count and has no percentiles."""
+    import netem.model as model
+
+    monkeypatch.setattr(model, "MAX_LATENCY_SAMPLES", 5)
+    log = model._LatencyLog()
+    for ns in range(3):
+        log.record(ns)
+    assert list(log.recent(2)) == [1, 2] and list(log.recent(9)) == [0, 1, 2]
+    for ns in range(3, 8):  # 8 samples into a ring of 5
+        log.record(ns)
+    assert [list(log.recent(n)) for n in (0, 1, 3, 4, 5, 9)] == [
+        [], [7], [5, 6, 7], [4, 5, 6, 7], [3, 4, 5, 6, 7], [3, 4, 5, 6, 7],
+    ]  # fmt: skip
+    channel = make_channel(parse_netem("delay 1ms"), seed=1)
+    for i in range(4):
+        channel.push(b"x", i * 1000)
+    assert len(channel.pop_due(10**9)) == 4
+    full, light = channel.stats(), channel.stats(samples=False)
+    assert list(channel.recent_latency_ns(2)) == [1_000_000, 1_000_000]
+    assert light.delivered == full.delivered == 4 and len(light.latency_samples_ns) == 0
+    assert full.latency_ms()["p50"] == 1.0 and light.latency_ms()["p50"] is None
+    assert light.latency_ms()["max"] == full.latency_ms()["max"] == 1.0
