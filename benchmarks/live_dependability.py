@@ -120,7 +120,8 @@ class RssWatch:
 PROBE_CODE = """
 import signal, sys, time
 import numpy as np
-from telerehab_runtime.clock import Pacer, make_realtime
+from telerehab_runtime.clock import Pacer
+from telerehab_runtime.realtime import make_realtime
 make_realtime(10)
 stop = []
 signal.signal(signal.SIGTERM, lambda *_: stop.append(1))

@@ -48,11 +48,18 @@ from common.protocol import (
     encode,
 )
 from netem.pair import ChannelPair
-from telerehab_runtime.clock import make_realtime
 from telerehab_runtime.control_auth import RelayAuth
 from telerehab_runtime.files import parse_netem_text, write_metrics
 from telerehab_runtime.lockstep import LockstepWait, StopFlag, Stopped
 from telerehab_runtime.options import ProcessOptions
+from telerehab_runtime.realtime import (
+    cpus_awake,
+    helper_priority,
+    make_helper_realtime,
+    make_realtime,
+    promote_threads,
+    set_helpers_priority,
+)
 from telerehab_runtime.session import Member
 
 log = logging.getLogger(__name__)
@@ -142,6 +149,7 @@ class Relay:
 
     def _on_realtime(self, direction: str) -> Callable[[zenoh.Sample], None]:
         def callback(sample: zenoh.Sample) -> None:
+            make_helper_realtime()
             att = sample.attachment
             payload = sample.payload.to_bytes()
             att_bytes = att.to_bytes() if att is not None else None
@@ -413,7 +421,15 @@ class Relay:
         )
 
     def _run_realtime(self, member: Member) -> None:
-        make_realtime(self.opts.rt_priority)
+        # the CPUs poll while idle (where permitted): an idle vCPU wakes late
+        with cpus_awake(self.opts.cpus_awake and self.opts.rt_priority > 0):
+            self._realtime_loop(member)
+
+    def _realtime_loop(self, member: Member) -> None:
+        if make_realtime(self.opts.rt_priority):
+            # the threads running the callbacks forward what is due at once: helpers
+            set_helpers_priority(helper_priority(self.opts.rt_priority))
+            promote_threads()
         t0 = time.monotonic_ns()
         dt_ns = self.cfg.run.dt_ns
         gone_since: int | None = None
@@ -429,6 +445,7 @@ class Relay:
                 if now >= next_viz:
                     self._sample((now - t0) * 1e-9)
                     next_viz = now + VIZ_PERIOD_NS
+                    promote_threads()  # threads Zenoh started since (cheap: a /proc listing)
                 nxt = self.pair.next_due_ns()
                 wait_ns = MAX_SLEEP_NS if nxt is None else nxt - now - SPIN_NS
                 if wait_ns > 0:

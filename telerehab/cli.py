@@ -364,11 +364,11 @@ def _cmd_viz(args: argparse.Namespace) -> int:
     from telerehab.viz.bridge import bridge_from_args
     from telerehab_runtime.lockstep import StopFlag
 
-    # a viewer: it yields the CPU to the control loops and the relay of the same host
-    os.nice(VIZ_NICE)
     # a stop during the start-up (rerun is slow to import) still ends with a whole file
     stop = StopFlag(threading.Event())
     stop.install()
+    # a viewer: it yields the CPU to the control loops and the relay of the same host
+    os.nice(VIZ_NICE)
     bridge_from_args(args, stop.event)()
     # the recording is whole; what is left is Zenoh's and Rerun's teardown, during which
     # Python restores the default handlers: a stop request now would kill the process

@@ -182,8 +182,9 @@ class Launch:
         # telemetry until the bridge listens)
         roles = ["slave", "master"] if o.direct else ["netem", "master", "slave"]
         if self.bridge:
-            # it joins the session first and imports Rerun after, at a lower priority
-            roles.append(VIZ)
+            # first: it joins the session before the sites tick, then opens its recording
+            # (see Bridge._open_recording); the sites hold their telemetry until it listens
+            roles.insert(0, VIZ)
         for role in roles:
             self._spawn(role)
         self._wait_ready(roles)

@@ -7,10 +7,6 @@ clock and sleep functions are injected so tests can drive the pacer with a fake 
 
 from __future__ import annotations
 
-import contextlib
-import logging
-import os
-import threading
 import time
 from array import array
 from collections.abc import Callable
@@ -18,54 +14,8 @@ from typing import Any
 
 import numpy as np
 
-log = logging.getLogger(__name__)
-
 # stalls listed in a timing summary (all are counted)
 MAX_LISTED_STALLS = 50
-
-
-def make_realtime(priority: int) -> bool:
-    """Put the calling thread in SCHED_FIFO at `priority` (1-99; 0 does nothing).
-
-    A 1 kHz loop sharing two CPUs with its peers misses deadlines mostly by being preempted
-    (docs/BENCHMARKS.md); a real-time class for the loop thread alone fixes most of it. It
-    needs root or CAP_SYS_NICE: without, it says so and carries on. The kernel's RT
-    throttling still leaves 5 % of each CPU to everything else, and the loop sleeps most of
-    each tick."""
-    if priority <= 0:
-        return False
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except (PermissionError, OSError) as exc:
-        log.warning(
-            "cannot run the loop in SCHED_FIFO %d (%s): timing will be looser", priority, exc
-        )
-        return False
-    return True
-
-
-_helper = threading.local()
-
-
-def make_helper_realtime(priority: int) -> None:
-    """Put the calling thread in SCHED_FIFO at `priority`, once per thread (0 does nothing);
-    quiet when not permitted (`make_realtime` of the loop has said so already).
-
-    For the threads a realtime loop waits on through the GIL: the Zenoh thread running a
-    subscriber's callback, the chores and the sender. Under the normal scheduler such a
-    thread can be preempted while it holds the GIL, and the loop then waits until it runs
-    again: 10-35 ms stalls of both sites at once were measured that way. In SCHED_FIFO it
-    runs until it lets go (and each holds the GIL for tens of µs at a time)."""
-    if priority <= 0 or getattr(_helper, "priority", 0) == priority:
-        return
-    _helper.priority = priority
-    with contextlib.suppress(PermissionError, OSError):
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-
-
-def helper_priority(loop_priority: int) -> int:
-    """The SCHED_FIFO priority of a loop's helper threads: just below the loop's (0: none)."""
-    return max(1, loop_priority - 1) if loop_priority > 0 else 0
 
 
 class Pacer:

@@ -35,6 +35,8 @@ class ProcessOptions:
     peer_timeout_s: float = 30.0
     # realtime: SCHED_FIFO priority of the loop thread (0: the normal scheduler)
     rt_priority: int = 0
+    # realtime: keep this host's CPUs out of idle halt while the loop runs (PM QoS)
+    cpus_awake: bool = True
 
 
 def process_options(args: argparse.Namespace, role: str, default_mode: str) -> dict[str, Any]:
@@ -46,6 +48,7 @@ def process_options(args: argparse.Namespace, role: str, default_mode: str) -> d
         "out_dir": Path(args.out) if args.out else Path("out") / args.session / role,
         "peer_timeout_s": args.peer_timeout,
         "rt_priority": args.rt_priority,
+        "cpus_awake": not args.let_cpus_idle,
     }
 
 
@@ -163,6 +166,13 @@ def add_run_args(p: argparse.ArgumentParser, *, site: bool) -> None:
         help="realtime: run the 1 kHz loop thread in SCHED_FIFO at priority N where permitted "
         "(root or CAP_SYS_NICE; otherwise a warning, and the normal scheduler); 0: off "
         "(default: %(default)s)",
+    )
+    p.add_argument(
+        "--let-cpus-idle",
+        action="store_true",
+        help="realtime: do not hold /dev/cpu_dma_latency at 0 while the loop runs (by default, "
+        "where permitted, idle CPUs poll instead of halting: wake-ups on time, at the cost of "
+        "idle CPU time and power)",
     )
     p.add_argument(
         "--log-level",

@@ -43,18 +43,19 @@ from common.metrics import percentiles_ms
 from common.protocol import Grant, Inbox, Keys, Start, Telemetry, decode, encode
 from common.traces import TraceBuffer
 from common.trajectory import Trajectory
-from telerehab_runtime.clock import (
-    Pacer,
-    TickTiming,
-    helper_priority,
-    make_helper_realtime,
-    make_realtime,
-    timing_summary,
-)
+from telerehab_runtime.clock import Pacer, TickTiming, timing_summary
 from telerehab_runtime.control_auth import SiteAuth
 from telerehab_runtime.files import load_trajectory, write_metrics
 from telerehab_runtime.lockstep import LockstepWait, StopFlag, Stopped
 from telerehab_runtime.options import ProcessOptions
+from telerehab_runtime.realtime import (
+    cpus_awake,
+    helper_priority,
+    make_helper_realtime,
+    make_realtime,
+    promote_threads,
+    set_helpers_priority,
+)
 from telerehab_runtime.session import Member
 from telerehab_runtime.tracefile import ColumnStream, TraceFile, read_columns
 from telerehab_runtime.transport import wait_matching
@@ -67,6 +68,8 @@ WIND_DOWN_S = 2.0
 WARN_AFTER_SAMPLES = 100
 # the chores run every this many ticks, and a telemetry batch holds this many rows
 TELEMETRY_EVERY = 10
+# every this many chores passes (1 s), threads started since are put in SCHED_FIFO too
+PROMOTE_EVERY = 100
 # telemetry batches held while no viewer listens yet (sent once one does) [batches]
 MAX_TELEMETRY_BACKLOG = 3000
 # held batches sent per chores pass once a viewer listens (the new one included): 4 catch up
@@ -217,8 +220,6 @@ class Site:
         self.chores: _Chores | None = None
         self._status_extra: dict[str, Any] = {}
         self._lockstep: _Lockstep | None = None
-        # SCHED_FIFO priority of the threads the realtime loop waits on (0: none)
-        self._helpers_priority = 0
         self._warned = False
         self._made_dirs: list[Path] = []
 
@@ -233,7 +234,7 @@ class Site:
             return
         # stamped on arrival: the latency is the link's, not the wait for the next tick
         arrived = time.time_ns()
-        make_helper_realtime(self._helpers_priority)
+        make_helper_realtime()
         # authenticated and decoded here, off the control thread, which only takes it
         self._inbox.put(("d", self.core.inbox.check(payload, attachment), arrived))
 
@@ -245,6 +246,7 @@ class Site:
             )
 
     def _on_start(self, sample: zenoh.Sample) -> None:
+        make_helper_realtime()
         att = sample.attachment
         payload = sample.payload.to_bytes()
         # a forged, replayed or malformed start is counted and dropped here
@@ -397,7 +399,10 @@ class Site:
                 if self._lockstep is not None:
                     self._lockstep.run(self._stop, opts.peer_timeout_s)
                 else:
-                    self._run_realtime(out_pub, start_pub, n_ticks)
+                    # the CPUs poll while idle (where permitted): an idle vCPU wakes late
+                    with cpus_awake(opts.cpus_awake and opts.rt_priority > 0) as awake:
+                        self._status_extra["cpus_awake"] = awake
+                        self._run_realtime(out_pub, start_pub, n_ticks)
                 completed = self.core.k >= n_ticks
             except Stopped:
                 log.warning("%s: stopped by %s at tick %d", self.role, self._stop.name, self.core.k)
@@ -489,14 +494,15 @@ class Site:
         core = self.core
         start_mono = self._wait_start(start_pub, n_ticks)
         fifo = self._status_extra["sched_fifo"] = make_realtime(self.opts.rt_priority)
-        helpers = self._helpers_priority = helper_priority(self.opts.rt_priority) if fifo else 0
+        set_helpers_priority(helper_priority(self.opts.rt_priority) if fifo else 0)
+        promote_threads()
         pacer = Pacer(self.cfg.run.dt_ns, start_mono, spin_ns=FIFO_SPIN_NS if fifo else SPIN_NS)
         self.timing = timing = TickTiming(pacer)
         chores = self.chores
         assert chores is not None
         sys.setswitchinterval(SWITCH_INTERVAL_S)
-        chores.start_thread(helpers)
-        sender = _Sender(out_pub, self.role, self.state_message, helpers)
+        chores.start_thread()
+        sender = _Sender(out_pub, self.role, self.state_message)
         send = sender.send
         state_record = core.state_record
         inbox = self._inbox
@@ -642,18 +648,16 @@ class _Sender:
         pub: zenoh.Publisher,
         role: str,
         message: Callable[[Any], tuple[bytes, bytes | None]],
-        priority: int,
     ) -> None:
         self._pub = pub
         self._message = message
-        self._priority = priority
         self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
         self.send = self._queue.put
         self._thread = threading.Thread(target=self._loop, name=f"{role}-sender", daemon=True)
         self._thread.start()
 
     def _loop(self) -> None:
-        make_helper_realtime(self._priority)
+        make_helper_realtime()
         pub, get, message = self._pub, self._queue.get, self._message
         while (record := get()) is not None:
             put(pub, *message(record))
@@ -692,10 +696,9 @@ class _Chores:
         self._columns = tuple(self.core.trace.columns)
         self._wall_offset_ns = time.time_ns() - time.monotonic_ns()
 
-    def start_thread(self, priority: int = 0) -> None:
-        """Run the chores on their own thread (SCHED_FIFO at `priority` if not 0)."""
+    def start_thread(self) -> None:
         self._thread = threading.Thread(
-            target=self._loop, args=(priority,), name=f"{self.site.role}-chores", daemon=True
+            target=self._loop, name=f"{self.site.role}-chores", daemon=True
         )
         self._thread.start()
 
@@ -706,14 +709,18 @@ class _Chores:
             self._thread.join()
             self._thread = None
 
-    def _loop(self, priority: int) -> None:
-        make_helper_realtime(priority)
+    def _loop(self) -> None:
+        make_helper_realtime()
+        passes = 0
         while True:
             self.wake.wait()
             self.wake.clear()
             if self._stopping:
                 return
             self.run_pass()
+            passes += 1
+            if passes % PROMOTE_EVERY == 0:
+                promote_threads()  # threads Zenoh started since
 
     def run_pass(self, *, flush: bool = False, final: bool = False) -> None:
         """Take what the control thread produced since the last pass and deal with it."""

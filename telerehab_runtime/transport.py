@@ -20,6 +20,7 @@ from typing import Any
 import zenoh
 
 from common.errors import ConfigError, Interrupted, TransportError
+from telerehab_runtime.realtime import make_helper_realtime
 
 log = logging.getLogger(__name__)
 
@@ -155,6 +156,7 @@ class PeerWatch:
         self._sub = session.liveliness().declare_subscriber(key_expr, self._on_sample, history=True)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
+        make_helper_realtime()  # beside a realtime loop, this thread holds its GIL now
         key = str(sample.key_expr)
         if sample.kind == zenoh.SampleKind.PUT:
             self._alive.add(key)

@@ -90,10 +90,10 @@ class Bridge:
         self.max_queue = 0
 
     def _open_recording(self) -> None:
-        """The Rerun side. Rerun takes ~1 s of CPU to import and start: the bridge joins the
-        session before, so that it joins while the sites start up, not while they tick (its
-        arrival held the link up for 20-60 ms when it came during the run); what arrives
-        meanwhile waits in the queue."""
+        """The Rerun side, once the bridge has joined the session: Rerun takes ~1 s of CPU to
+        import and open, and a process that joins while the sites tick holds their link up
+        (the relay, a Zenoh router, takes it in); the launcher starts the bridge first, so
+        it joins while the others start up. What arrives meanwhile waits in the queue."""
         from telerehab.viz.logger import ChannelEnergyMeter, RerunLogger, RunKind
 
         spec, session, run_id, relay = self._viewer
@@ -323,7 +323,7 @@ def bridge_from_args(
 ) -> Callable[[], dict[str, Any]]:
     """The bridge of a parsed `telerehab viz` command line."""
     from common.errors import ConfigError
-    from telerehab.viz.logger import parse_rerun_spec
+    from telerehab.viz.spec import parse_rerun_spec
     from telerehab_runtime.options import resolve_config
 
     if not args.connect and not args.listen:

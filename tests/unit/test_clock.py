@@ -3,6 +3,10 @@ spinning the last stretch, and counting misses, stalls, jitter and catch-up."""
 
 from __future__ import annotations
 
+import os
+import struct
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -97,3 +101,26 @@ def test_draining_keeps_every_tick_once() -> None:
     assert np.array_equal(merged["deadline_ns"], np.arange(80) * MS)
     first = {n: v[:50] for n, v in merged.items()}
     assert timing_summary(first, MS) == whole
+
+
+def test_cpus_awake_holds_a_zero_latency_request_while_in_the_block(tmp_path: Path) -> None:
+    """The PM QoS request is a 32-bit 0 written to the device and held open; where it cannot
+    be opened the block runs anyway, told so."""
+    from telerehab_runtime.realtime import cpus_awake
+
+    device = tmp_path / "cpu_dma_latency"
+    device.write_bytes(b"\xff" * 4)
+    with cpus_awake(True, str(device)) as held:
+        assert held and device.read_bytes() == struct.pack("i", 0)
+        opened = {os.readlink(f"/proc/self/fd/{fd}") for fd in os.listdir("/proc/self/fd")
+                  if os.path.exists(f"/proc/self/fd/{fd}")}  # fmt: skip
+        assert str(device) in opened
+    assert str(device) not in {
+        os.readlink(f"/proc/self/fd/{fd}")
+        for fd in os.listdir("/proc/self/fd")
+        if os.path.exists(f"/proc/self/fd/{fd}")
+    }
+    with cpus_awake(True, str(tmp_path / "missing")) as held:
+        assert not held
+    with cpus_awake(False, str(device)) as held:
+        assert not held

@@ -1,0 +1,125 @@
+"""Real-time scheduling of the loops and of the threads beside them.
+
+Kept apart from `clock` (numpy) so that what every process imports stays light.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import struct
+import threading
+from collections.abc import Iterator
+
+log = logging.getLogger(__name__)
+
+
+def make_realtime(priority: int) -> bool:
+    """Put the calling thread in SCHED_FIFO at `priority` (1-99; 0 does nothing).
+
+    A 1 kHz loop sharing two CPUs with its peers misses deadlines mostly by being preempted
+    (docs/BENCHMARKS.md); a real-time class for the loop thread alone fixes most of it. It
+    needs root or CAP_SYS_NICE: without, it says so and carries on. The kernel's RT
+    throttling still leaves 5 % of each CPU to everything else, and the loop sleeps most of
+    each tick."""
+    if priority <= 0:
+        return False
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (PermissionError, OSError) as exc:
+        log.warning(
+            "cannot run the loop in SCHED_FIFO %d (%s): timing will be looser", priority, exc
+        )
+        return False
+    return True
+
+
+_helper = threading.local()
+# the SCHED_FIFO priority of this process's helper threads (0: none), set by its realtime loop
+_helpers_priority = 0
+
+
+def set_helpers_priority(priority: int) -> None:
+    """From now on, every thread of this process that calls `make_helper_realtime` runs in
+    SCHED_FIFO at `priority` (0: none)."""
+    global _helpers_priority
+    _helpers_priority = priority
+
+
+def make_helper_realtime() -> None:
+    """Put the calling thread in SCHED_FIFO at the process's helper priority, once per
+    thread (nothing while none is set); quiet when not permitted (`make_realtime` of the
+    loop has said so already).
+
+    For every thread that runs Python beside a realtime loop: the Zenoh threads running the
+    subscribers' callbacks (samples, liveliness), the chores and the sender. Under the
+    normal scheduler such a thread can be preempted while it holds the GIL, and the loop
+    then waits until it runs again: 10-40 ms stalls were measured that way, when another
+    process started up. In SCHED_FIFO it runs until it lets go (each holds the GIL for tens
+    of µs at a time)."""
+    priority = _helpers_priority
+    if priority <= 0 or getattr(_helper, "priority", 0) == priority:
+        return
+    _helper.priority = priority
+    with contextlib.suppress(PermissionError, OSError):
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+
+
+def helper_priority(loop_priority: int) -> int:
+    """The SCHED_FIFO priority of a loop's helper threads: just below the loop's (0: none)."""
+    return max(1, loop_priority - 1) if loop_priority > 0 else 0
+
+
+# the kernel's PM QoS interface for the CPUs' wake-up latency (held while its file is open)
+CPU_DMA_LATENCY = "/dev/cpu_dma_latency"
+
+
+@contextlib.contextmanager
+def cpus_awake(enabled: bool, path: str = CPU_DMA_LATENCY) -> Iterator[bool]:
+    """While in the block, ask the kernel for a CPU wake-up latency of 0 µs (PM QoS), so that
+    idle CPUs poll instead of halting; yields whether the request holds.
+
+    A 1 kHz loop sleeps ~90 % of each tick. On a VM an idle vCPU halts, and its wake-up
+    then waits for the host: a bare loop alone woke more than 1 ms late in 0.24-0.71 % of
+    ticks with a p99 of 290-670 µs, and 0.13 % with a p99 of ~80 µs under this request
+    (docs/BENCHMARKS.md). It is what cyclictest does; it costs idle CPU time (polling) and
+    power, and needs root (otherwise a warning, and nothing changes)."""
+    fd = None
+    if enabled:
+        try:
+            fd = os.open(path, os.O_WRONLY)
+            os.write(fd, struct.pack("i", 0))
+        except OSError as exc:
+            log.warning(
+                "cannot keep the CPUs out of idle via %s (%s): wake-ups may be late", path, exc
+            )
+            if fd is not None:
+                os.close(fd)
+            fd = None
+    try:
+        yield fd is not None
+    finally:
+        if fd is not None:
+            os.close(fd)
+
+
+def promote_threads() -> int:
+    """Every thread of this process still under the normal scheduler into SCHED_FIFO at the
+    helper priority (nothing while none is set); the number promoted.
+
+    Zenoh's runtime threads (rx-N, tx-N, app-N, net-N) run no Python of ours, but they take
+    the GIL to drop Python objects: one preempted while it held it stalled both loops for
+    15-35 ms when another process joined the session. The runtime starts threads lazily, so
+    a loop calls this again from time to time."""
+    priority = _helpers_priority
+    if priority <= 0:
+        return 0
+    promoted = 0
+    for name in os.listdir("/proc/self/task"):
+        tid = int(name)
+        with contextlib.suppress(PermissionError, OSError):
+            if os.sched_getscheduler(tid) == os.SCHED_OTHER:
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+                promoted += 1
+    return promoted
