@@ -21,6 +21,9 @@ from common.traces import rows_to_table
 
 log = logging.getLogger(__name__)
 
+# rows per Parquet row group at the end of a run (a 40-column trace: ~10 MB at a time)
+ROW_GROUP_ROWS = 32_768
+
 
 class ColumnStream:
     """Append columns in batches to `<stem>.arrows`; `finish()` writes `<stem>.parquet`."""
@@ -54,8 +57,18 @@ class ColumnStream:
         stream = self.stem.with_suffix(".arrows")
         path = self.stem.with_suffix(".parquet")
         with pq.ParquetWriter(path, self.schema, compression="zstd") as out:
+            # whole row groups: one per streamed batch (a few hundred rows) made the writer's
+            # metadata alone ~90 MB for a 10-minute trace (and its copy 7x slower)
+            pending: list[pa.RecordBatch] = []
+            rows = 0
             for batch in _batches(stream):
-                out.write_batch(batch)
+                pending.append(batch)
+                rows += batch.num_rows
+                if rows >= ROW_GROUP_ROWS:
+                    out.write_table(pa.Table.from_batches(pending, self.schema))
+                    pending, rows = [], 0
+            if pending:
+                out.write_table(pa.Table.from_batches(pending, self.schema))
         stream.unlink(missing_ok=True)
         return path
 
