@@ -143,6 +143,8 @@ def _u32(probability: float) -> int:
 
 # Latency samples kept for the percentiles; beyond this the most recent ones are kept.
 MAX_LATENCY_SAMPLES: Final = 1 << 21
+# they are held in chunks of this many (allocated whole, never grown)
+LATENCY_CHUNK: Final = 1 << 16
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -217,39 +219,63 @@ def _percentile(ordered: list[int], quantile: float) -> float:
 
 
 class _LatencyLog:
-    """Latency samples [ns] in a bounded ring, plus exact count, sum and max over all."""
+    """Latency samples [ns], the most recent ones in fixed chunks, plus exact count, sum and
+    max over all.
 
-    __slots__ = ("count", "max_ns", "next_slot", "samples", "sum_ns")
+    The chunks are allocated whole and never grow (one array appended to up to 2^21 samples
+    is reallocated and copied, megabytes at a time, as it grows: inside the relay's lock).
+    Once MAX_LATENCY_SAMPLES are held, the oldest chunk is dropped (between MAX -
+    LATENCY_CHUNK and MAX are kept)."""
+
+    __slots__ = ("_chunks", "_fill", "count", "max_ns", "sum_ns")
 
     def __init__(self) -> None:
-        self.samples: array[int] = array("q")
-        self.next_slot = 0
+        self._chunks: list[array[int]] = []
+        self._fill = 0  # samples in the last chunk
         self.count = 0
         self.sum_ns = 0
         self.max_ns = 0
 
+    @property
+    def samples(self) -> array[int]:
+        """Every sample held, oldest first (a copy)."""
+        out = array("q")
+        for chunk in self._chunks[:-1]:
+            out.extend(chunk)
+        if self._chunks:
+            out.extend(self._chunks[-1][: self._fill])
+        return out
+
     def recent(self, n: int) -> array[int]:
-        """The last n samples recorded (fewer if the ring holds fewer), oldest first."""
-        held = len(self.samples)
-        n = min(n, held)
-        if n <= 0:
-            return array("q")
-        if held < MAX_LATENCY_SAMPLES:
-            return self.samples[held - n :]
-        end = self.next_slot  # the ring is full: the newest sample is just before next_slot
-        if n <= end:
-            return self.samples[end - n : end]
-        return self.samples[held - (n - end) :] + self.samples[:end]
+        """The last n samples recorded (fewer if fewer are held), oldest first."""
+        out: list[array[int]] = []
+        need = n
+        last = True
+        for chunk in reversed(self._chunks):
+            if need <= 0:
+                break
+            held = chunk[: self._fill] if last else chunk
+            last = False
+            take = held[max(0, len(held) - need) :]
+            out.append(take)
+            need -= len(take)
+        result = array("q")
+        for part in reversed(out):
+            result.extend(part)
+        return result
 
     def snapshot(self, samples: bool) -> array[int]:
-        return array("q", self.samples) if samples else array("q")
+        return self.samples if samples else array("q")
 
     def record(self, latency_ns: int) -> None:
-        if len(self.samples) < MAX_LATENCY_SAMPLES:
-            self.samples.append(latency_ns)
-        else:
-            self.samples[self.next_slot] = latency_ns
-            self.next_slot = (self.next_slot + 1) % MAX_LATENCY_SAMPLES
+        size = min(LATENCY_CHUNK, MAX_LATENCY_SAMPLES)
+        if not self._chunks or self._fill == size:
+            if len(self._chunks) * size >= MAX_LATENCY_SAMPLES:
+                self._chunks.pop(0)
+            self._chunks.append(array("q", bytes(8 * size)))
+            self._fill = 0
+        self._chunks[-1][self._fill] = latency_ns
+        self._fill += 1
         self.count += 1
         self.sum_ns += latency_ns
         if latency_ns > self.max_ns:

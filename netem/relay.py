@@ -131,6 +131,8 @@ class Relay:
         self._telemetry_pub: zenoh.Publisher | None = None
         self._telemetry_seq = 0
         self.samples: list[list[float]] = []
+        # per direction, the deliveries counted at the last statistics row
+        self._sampled_count = {d: 0 for d in DIRECTIONS}
         # the due time the realtime timer loop sleeps towards (0 while it is awake)
         self._timer_target = 0
         # lockstep: whether anyone subscribes to each .../rx key
@@ -231,12 +233,17 @@ class Relay:
     def _sample(self, sim_time_s: float) -> None:
         """One row of each direction's statistics for viewers (call with the lock held):
         realtime, a telemetry batch; lockstep, kept for the recording made after the run."""
-        stats = self.pair.stats()
         row = [sim_time_s]
         for d in DIRECTIONS:
-            s = stats[d]
-            p50 = (s.get("latency_ms") or {}).get("p50")
-            row += [math.nan if p50 is None else p50, s["delivered"], s["dropped"], s["in_flight"]]
+            channel = self.pair.channels[d]
+            s = channel.stats(samples=False)
+            # the latency of what was delivered since the last row: a live figure, and cheap
+            # (the whole run's percentiles sorted up to 2 x 2^21 samples under the lock every
+            # 100 ms: the link's lag p99 crept from 2 to 17 ticks over 10 minutes)
+            recent = channel.recent_latency_ns(s.latency_count - self._sampled_count[d])
+            self._sampled_count[d] = s.latency_count
+            p50 = np.median(np.frombuffer(recent, dtype=np.int64)) / 1e6 if recent else math.nan
+            row += [float(p50), s.delivered, s.dropped, s.in_flight]
         if self._telemetry_pub is None:
             self.samples.append(row)
             return

@@ -591,16 +591,18 @@ def test_recent_latencies_across_the_ring_and_a_snapshot_without_samples(
     has wrapped; a snapshot without samples keeps every count and has no percentiles."""
     import netem.model as model
 
-    monkeypatch.setattr(model, "MAX_LATENCY_SAMPLES", 5)
+    monkeypatch.setattr(model, "MAX_LATENCY_SAMPLES", 6)
+    monkeypatch.setattr(model, "LATENCY_CHUNK", 2)
     log = model._LatencyLog()
     for ns in range(3):
         log.record(ns)
     assert list(log.recent(2)) == [1, 2] and list(log.recent(9)) == [0, 1, 2]
-    for ns in range(3, 8):  # 8 samples into a ring of 5
+    for ns in range(3, 9):  # 9 samples into 3 chunks of 2: the oldest chunks are dropped
         log.record(ns)
-    assert [list(log.recent(n)) for n in (0, 1, 3, 4, 5, 9)] == [
-        [], [7], [5, 6, 7], [4, 5, 6, 7], [3, 4, 5, 6, 7], [3, 4, 5, 6, 7],
+    assert [list(log.recent(n)) for n in (0, 1, 2, 3, 4, 9)] == [
+        [], [8], [7, 8], [6, 7, 8], [5, 6, 7, 8], [4, 5, 6, 7, 8],
     ]  # fmt: skip
+    assert list(log.samples) == [4, 5, 6, 7, 8] and log.count == 9 and log.max_ns == 8
     channel = make_channel(parse_netem("delay 1ms"), seed=1)
     for i in range(4):
         channel.push(b"x", i * 1000)
