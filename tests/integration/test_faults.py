@@ -42,6 +42,8 @@ WATCHDOG_TICKS = round(SafetyConfig().watchdog_s / 1e-3)
 RESUME_WITHIN = 300
 # a fault injected once a site reported tick k: its last fresh sample is after k - this
 FAULT_MARGIN = 100
+# ticks after the reported tick within which a fault sent then has surely happened
+FAULT_WINDOW_TICKS = 1500
 
 
 class StatusWatch:
@@ -175,10 +177,12 @@ def resume_after(s: dict[str, np.ndarray], hold: int) -> tuple[int, int]:
     return int(back[0]), hold + int(after[0])
 
 
-def longest_gap(s: dict[str, np.ndarray], after: int) -> int:
-    """The longest run of ticks without a fresh master sample after tick `after` [ticks]."""
+def longest_gap(s: dict[str, np.ndarray], after: int, until: int | None = None) -> int:
+    """The longest run of ticks without a fresh master sample between ticks `after` and
+    `until` [ticks]."""
     fresh = fresh_ticks(s)
-    return int(np.max(np.diff(fresh[fresh >= after])))
+    fresh = fresh[(fresh >= after) & (fresh <= (until if until is not None else fresh.max()))]
+    return int(np.max(np.diff(fresh)))
 
 
 @pytest.fixture
@@ -257,7 +261,9 @@ def test_relay_frozen_for_50_ms_rides_through(
     assert p["master"].wait(60) == 0, p["master"].output
     s = assert_safe(tmp_path)
     stalls = own_stalls(tmp_path)
-    gap = longest_gap(s, 2000)
+    # around the fault (sent once the slave reported tick 2000): a later freeze of the whole
+    # machine, both sites' loops at once (seen: 87 ms), is not the relay's
+    gap = longest_gap(s, 2000, 2000 + FAULT_WINDOW_TICKS)
     # the relay may have been a few ms behind when it froze, which shortens the gap seen
     assert gap >= 35, f"longest link gap {gap} ms: the stall was not seen"
     assert gap < WATCHDOG_TICKS, f"longest link gap {gap} ms; site loop stalls {stalls}"
