@@ -23,6 +23,11 @@ the probe's and the share not explained by a machine stall, period jitter p99, c
 work p50 / p99, tick 0 after the command started, Ĥ, and the processes' RSS at start and end.
 `--long-minutes M` adds one `run` of M minutes that samples every process's RSS over time
 (the memory must stay flat after start-up).
+
+Before measuring, the project's sources are byte-compiled (`compileall`), as any first run
+leaves them: under PYTHONDONTWRITEBYTECODE=1 (set here, and in many Docker images) Python
+would compile ~35 modules in each of the four processes at every start, ~60 ms of CPU each,
+which tick 0 would count. `--no-compile` measures without.
 """
 
 from __future__ import annotations
@@ -207,6 +212,21 @@ def inproc_H_hat(duration_s: float) -> list[float]:
     cfg = Config()
     cfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, duration_s=duration_s))
     return list(run_inproc(cfg).metrics()["slave"]["H_hat_final"])
+
+
+PACKAGES = ("common", "master_site", "slave_site", "netem", "telerehab", "telerehab_runtime")
+
+
+def bytecode(compile_first: bool) -> str:
+    """Byte-compile the project's packages (Python reads a cache it may not write), or say
+    how the cache stands."""
+    if compile_first:
+        import compileall
+
+        ok = all(compileall.compile_dir(REPO / d, quiet=1) for d in PACKAGES)
+        return "compiled before the runs" if ok else "compiling failed"
+    cached = sys.flags.dont_write_bytecode
+    return "left as it is" + (" (PYTHONDONTWRITEBYTECODE=1)" if cached else "")
 
 
 def hog() -> subprocess.Popen[bytes]:
@@ -453,9 +473,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cases", default="run,by-hand,run+hog,by-hand+hog")
     p.add_argument("--long-minutes", type=float, default=0.0, help="one long run for RSS")
     p.add_argument("--json", metavar="FILE")
+    p.add_argument("--no-compile", action="store_true", help="leave the bytecode cache as it is")
     args = p.parse_args(argv)
     print(f"machine: {machine_note()}", flush=True)
-    results: dict[str, Any] = {"machine": machine_note()}
+    results: dict[str, Any] = {"machine": machine_note(), "bytecode": bytecode(not args.no_compile)}
+    print(f"bytecode: {results['bytecode']}", flush=True)
     work = Path(tempfile.mkdtemp(prefix="live-dep-"))
     cases = [c.strip() for c in args.cases.split(",") if c.strip()]
     h_ref = inproc_H_hat(args.duration) if cases else []

@@ -23,9 +23,6 @@ from telerehab_runtime.options import (
 log = logging.getLogger("telerehab")
 # when this command started (its imports included): `telerehab run` reports tick 0 from here
 STARTED_MONO_NS = time.monotonic_ns()
-# `telerehab viz` runs at this niceness: on a host it shares with a site or the relay, a
-# viewer must never take a CPU from them (the loops run in SCHED_FIFO, their Zenoh threads not)
-VIZ_NICE = 10
 
 
 def _cmd_config_show(args: argparse.Namespace) -> int:
@@ -357,18 +354,19 @@ def _cmd_merge(args: argparse.Namespace) -> int:
 
 
 def _cmd_viz(args: argparse.Namespace) -> int:
-    import os
     import signal
     import threading
 
     from telerehab.viz.bridge import bridge_from_args
+    from telerehab.viz.spec import be_nice
     from telerehab_runtime.lockstep import StopFlag
 
     # a stop during the start-up (rerun is slow to import) still ends with a whole file
     stop = StopFlag(threading.Event())
     stop.install()
-    # a viewer: it yields the CPU to the control loops and the relay of the same host
-    os.nice(VIZ_NICE)
+    # a viewer: it yields the CPU to the control loops and the relay of the same host (one
+    # that `telerehab run` started is nice from its start)
+    be_nice()
     bridge_from_args(args, stop.event)()
     # the recording is whole; what is left is Zenoh's and Rerun's teardown, during which
     # Python restores the default handlers: a stop request now would kill the process

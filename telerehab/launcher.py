@@ -20,6 +20,7 @@ from typing import IO, Any, Literal
 from common.config import Config, config_to_toml
 from common.errors import TelerehabError, TransportError
 from common.protocol import Keys
+from telerehab.viz.spec import be_nice
 from telerehab_runtime.auth import RELAY_ENV_VAR, derive_relay_key, load_key, relay_key_text
 from telerehab_runtime.control_auth import KeyRing
 from telerehab_runtime.transport import READY_PREFIX, check_endpoint
@@ -219,6 +220,8 @@ class Launch:
         )
         if self.pgid is None:
             self.pgid = popen.pid
+        if role == VIZ:  # nice from its first import on, not once it has parsed its arguments
+            be_nice(popen.pid)
         proc = Proc(role, popen, log_path)
         threading.Thread(target=_pump, args=(proc, popen.stdout, log_file), daemon=True).start()
         self.procs[role] = proc

@@ -14,6 +14,8 @@ from typing import Any
 
 import numpy as np
 
+from common.quantiles import Quantiles
+
 # stalls listed in a timing summary (all are counted)
 MAX_LISTED_STALLS = 50
 
@@ -57,19 +59,21 @@ class TickTiming:
 
     A tick misses its deadline when its work ends after the next tick is due (the loop then
     runs late ticks back to back to catch up, so simulated time stays locked to wall time).
-    Period jitter is |start(k) - start(k-1) - period|. A long run `drain`s the times to disk
-    as it goes and summarises what it wrote (`timing_summary`), keeping nothing in memory.
+    Period jitter is |start(k) - start(k-1) - period|. A long run `drain`s the times (to
+    disk) as it goes; each drained block is folded into `stats`, so that memory stays flat
+    however long the run, and `summary` covers every tick recorded.
     """
 
-    __slots__ = ("_end", "_start", "drained", "pacer", "period_ns")
+    __slots__ = ("_end", "_start", "drained", "pacer", "period_ns", "stats")
 
     def __init__(self, pacer: Pacer) -> None:
         self.pacer = pacer
         self.period_ns = pacer.period_ns
         self._start = array("q")
         self._end = array("q")
-        # ticks already taken out by `drain`
+        # ticks already taken out by `drain`, and what they came to
         self.drained = 0
+        self.stats = TimingStats(pacer.period_ns)
 
     def record(self, start_ns: int, end_ns: int) -> None:
         self._start.append(start_ns)
@@ -91,60 +95,118 @@ class TickTiming:
         return {"start_ns": start, "end_ns": end, "deadline_ns": deadline}
 
     def drain(self) -> dict[str, np.ndarray]:
-        """`arrays()`, and forget them. Safe while the loop thread records: only the ticks
-        taken are removed (each array operation is atomic under the GIL)."""
+        """`arrays()`, folded into `stats` and forgotten. Safe while the loop thread records:
+        only the ticks taken are removed (each array operation is atomic under the GIL)."""
         out = self.arrays()
         n = len(out["end_ns"])
         del self._start[:n]
         del self._end[:n]
         self.drained += n
+        self.stats.add(out)
         return out
 
-    def summary(self, stall_ms: float = 5.0) -> dict[str, Any]:
-        """`timing_summary` of the ticks not drained."""
-        return timing_summary(self.arrays(), self.period_ns, stall_ms)
+    def summary(self) -> dict[str, Any]:
+        """`TimingStats.summary` of every tick recorded, drained or not."""
+        stats = self.stats.copy()
+        stats.add(self.arrays())
+        return stats.summary()
+
+
+class TimingStats:
+    """What blocks of tick times (`TickTiming.arrays`, in order) come to, in fixed memory:
+    exact counts, stalls and maxima; percentiles to ~0.1 % (`common.quantiles`)."""
+
+    def __init__(self, period_ns: int, stall_ms: float = 5.0) -> None:
+        self.period_ns = period_ns
+        self.stall_ms = stall_ms
+        self.ticks = 0
+        self.misses = 0
+        self.jitter = Quantiles()
+        self.late = Quantiles()
+        self.work = Quantiles()
+        self._last_start: int | None = None
+        # the stalls listed, how many there were, and the one still going at a block's end
+        self.stalls: list[dict[str, Any]] = []
+        self.stall_count = 0
+        self._open: dict[str, Any] | None = None
+
+    def copy(self) -> TimingStats:
+        out = TimingStats(self.period_ns, self.stall_ms)
+        out.ticks, out.misses, out._last_start = self.ticks, self.misses, self._last_start
+        out.jitter, out.late, out.work = self.jitter.copy(), self.late.copy(), self.work.copy()
+        out.stalls = [dict(s) for s in self.stalls]
+        out.stall_count = self.stall_count
+        out._open = None if self._open is None else dict(self._open)
+        return out
+
+    def add(self, a: dict[str, np.ndarray]) -> None:
+        """Fold in the next block of ticks: start, end and deadline times [ns]."""
+        start, end, deadline = a["start_ns"], a["end_ns"], a["deadline_ns"]
+        n = len(start)
+        if n == 0:
+            return
+        late = start - deadline
+        self.late.add(late)
+        self.work.add(end - start)
+        self.misses += int(np.count_nonzero(end > deadline + self.period_ns))
+        starts = start if self._last_start is None else np.concatenate(([self._last_start], start))
+        self.jitter.add(np.abs(np.diff(starts) - self.period_ns))
+        self._last_start = int(start[-1])
+        # a stall is a run of late ticks: where each run starts and its worst lateness
+        for k in np.flatnonzero(late > self.stall_ms * 1e6):
+            tick, late_ms = self.ticks + int(k), float(late[k] / 1e6)
+            run = self._open
+            if run is not None and run["last"] == tick - 1:
+                run["last"], run["late_ms"] = tick, max(run["late_ms"], late_ms)
+            else:
+                self._close()
+                self._open = {"tick": tick, "late_ms": late_ms, "last": tick}
+        self.ticks += n
+
+    def _close(self) -> None:
+        if self._open is not None:
+            self.stall_count += 1
+            if len(self.stalls) < MAX_LISTED_STALLS:
+                self.stalls.append({"tick": self._open["tick"], "late_ms": self._open["late_ms"]})
+            self._open = None
+
+    def summary(self) -> dict[str, Any]:
+        """Miss rate, jitter, lateness and work percentiles, and the stalls longer than
+        stall_ms."""
+        n = self.ticks
+        if n == 0:
+            return {"ticks": 0, "deadline_misses": 0, "deadline_miss_rate": None}
+        done = self.copy()
+        done._close()
+        jitter = done.jitter if done.jitter.count else _zero()
+        return {
+            "ticks": n,
+            "deadline_misses": self.misses,
+            "deadline_miss_rate": self.misses / n,
+            "period_jitter_us": _us(jitter),
+            "wake_lateness_us": _us(done.late),
+            # the control thread's work per tick: wake-up to the end of its step
+            "work_us": _us(done.work),
+            "stalls": done.stalls,
+            "stall_count": done.stall_count,
+        }
+
+
+def _zero() -> Quantiles:
+    q = Quantiles()
+    q.add([0])
+    return q
+
+
+def _us(q: Quantiles) -> dict[str, float | None]:
+    s = q.summary(1e3)
+    return {"p50": s["p50"], "p99": s["p99"], "max": s["max"]}
 
 
 def timing_summary(
     a: dict[str, np.ndarray], period_ns: int, stall_ms: float = 5.0
 ) -> dict[str, Any]:
-    """Miss rate, jitter, lateness and work percentiles, and the stalls longer than stall_ms,
-    of start, end and deadline times [ns] (`TickTiming.arrays`, or read back from disk)."""
-    n = len(a["start_ns"])
-    if n == 0:
-        return {"ticks": 0, "deadline_misses": 0, "deadline_miss_rate": None}
-    late = (a["start_ns"] - a["deadline_ns"]) / 1e3  # µs
-    work = (a["end_ns"] - a["start_ns"]) / 1e3
-    missed = a["end_ns"] > a["deadline_ns"] + period_ns
-    jitter = np.abs(np.diff(a["start_ns"]) - period_ns) / 1e3 if n > 1 else np.zeros(1)
-    stall_idx = np.flatnonzero(late > stall_ms * 1e3)
-    # a stall is a run of late ticks: report where each run starts and its worst lateness
-    runs = []
-    if stall_idx.size:
-        runs = np.split(stall_idx, np.flatnonzero(np.diff(stall_idx) > 1) + 1)
-    stalls = [
-        {"tick": int(r[0]), "late_ms": float(late[r].max() / 1e3)} for r in runs[:MAX_LISTED_STALLS]
-    ]
-    return {
-        "ticks": n,
-        "deadline_misses": int(missed.sum()),
-        "deadline_miss_rate": float(missed.mean()),
-        "period_jitter_us": {
-            "p50": float(np.percentile(jitter, 50)),
-            "p99": float(np.percentile(jitter, 99)),
-            "max": float(jitter.max()),
-        },
-        "wake_lateness_us": {
-            "p50": float(np.percentile(late, 50)),
-            "p99": float(np.percentile(late, 99)),
-            "max": float(late.max()),
-        },
-        # the control thread's work per tick: wake-up to the end of its step
-        "work_us": {
-            "p50": float(np.percentile(work, 50)),
-            "p99": float(np.percentile(work, 99)),
-            "max": float(work.max()),
-        },
-        "stalls": stalls,
-        "stall_count": len(runs),
-    }
+    """`TimingStats.summary` of one block of start, end and deadline times [ns]."""
+    stats = TimingStats(period_ns, stall_ms)
+    stats.add(a)
+    return stats.summary()

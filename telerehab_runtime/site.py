@@ -39,11 +39,11 @@ import zenoh
 
 from common.config import Config, config_to_dict
 from common.errors import ProtocolError, TransportError
-from common.metrics import percentiles_ms
 from common.protocol import Grant, Inbox, Keys, Start, Telemetry, decode, encode
+from common.quantiles import Quantiles
 from common.traces import TraceBuffer
 from common.trajectory import Trajectory
-from telerehab_runtime.clock import Pacer, TickTiming, timing_summary
+from telerehab_runtime.clock import Pacer, TickTiming
 from telerehab_runtime.control_auth import SiteAuth
 from telerehab_runtime.files import load_trajectory, write_metrics
 from telerehab_runtime.lockstep import LockstepWait, StopFlag, Stopped
@@ -57,7 +57,7 @@ from telerehab_runtime.realtime import (
     set_helpers_priority,
 )
 from telerehab_runtime.session import Member
-from telerehab_runtime.tracefile import ColumnStream, TraceFile, read_columns
+from telerehab_runtime.tracefile import ColumnStream, TraceFile
 from telerehab_runtime.transport import wait_matching
 
 log = logging.getLogger(__name__)
@@ -216,6 +216,8 @@ class Site:
             core.inbox.set_verifier(verify)
         self.received = 0
         self.timing: TickTiming | None = None
+        # the latency of every sample taken from the inbox [ns] (`_Chores`)
+        self.latency = Quantiles()
         self.files: _Files | None = None
         self.chores: _Chores | None = None
         self._status_extra: dict[str, Any] = {}
@@ -265,7 +267,8 @@ class Site:
 
     def publish_state(self, pub: zenoh.Publisher, send_ns: int) -> None:
         """Put the core's state of this tick, signed when the session has a key."""
-        put(pub, *self.state_message(self.core.state_record(send_ns)))
+        payload, attachment = self.state_message(self.core.state_record(send_ns))
+        pub.put(payload, attachment=attachment)
 
     def publish_status(self, pub: zenoh.Publisher, **extra: Any) -> None:
         """The low-rate status message (docs/PROTOCOL.md)."""
@@ -453,11 +456,7 @@ class Site:
             wait_matching([start_pub], timeout_s, "start announcement", stop)
             epoch = time.time_ns() + lead_ns
             payload = encode(Start(epoch, self.cfg.run.dt_ns, n_ticks))
-            att = self._auth.start_attachment(payload)
-            if att is None:
-                start_pub.put(payload)
-            else:
-                start_pub.put(payload, attachment=att)
+            start_pub.put(payload, attachment=self._auth.start_attachment(payload))
             return epoch - offset
         deadline = time.monotonic() + timeout_s
         while True:
@@ -540,13 +539,12 @@ class Site:
         core = self.core
         inbox = core.inbox
         timing: dict[str, Any] = {"wall_s": wall_s}
-        files = self.files
         if self.timing is not None:
-            arrays = files.timing_arrays() if files is not None else self.timing.arrays()
-            timing.update(timing_summary(arrays, self.timing.period_ns))
+            timing.update(self.timing.summary())
             # when tick 0 was due on this host's monotonic clock [ns]
             timing["tick0_mono_ns"] = self.timing.pacer.start_ns
-        latency = files.latency_ms() if files is not None else np.array(inbox.latency_ms)
+        latency = self.latency.copy()  # and the samples no chores pass took yet
+        latency.add(_ns(inbox.latency_ms))
         return {
             "schema": "telerehab.site/1",
             "role": self.role,
@@ -558,7 +556,7 @@ class Site:
             "completed": completed,
             "error": error,
             "sent": core.sent,
-            "inbox": {**inbox.counters(), "latency_ms": percentiles_ms(latency)},
+            "inbox": {**inbox.counters(), "latency_ms": latency.summary(1e6)},
             "auth": self._auth.report(),
             "timing": timing,
             "config": config_to_dict(self.cfg),
@@ -615,23 +613,10 @@ class _Files:
         for stream in (self.trace, self.timing, self.latency_stream):
             stream.discard()
 
-    def timing_arrays(self) -> dict[str, np.ndarray]:
-        table = read_columns(self.timing.stem) if self.timing.rows else None
-        names = ("start_ns", "end_ns", "deadline_ns")
-        if table is None:
-            return {n: np.zeros(0, dtype=np.int64) for n in names}
-        return {n: table.column(n).to_numpy() for n in names}
 
-    def latency_ms(self) -> np.ndarray:
-        """Every sample's latency [ms], read back."""
-        return read_columns(self.latency_stream.stem).column("latency_ms").to_numpy()
-
-
-def put(pub: zenoh.Publisher, payload: bytes, attachment: bytes | None) -> None:
-    if attachment is None:
-        pub.put(payload)
-    else:
-        pub.put(payload, attachment=attachment)
+def _ns(latency_ms: Any) -> np.ndarray:
+    """Latency samples [ms] as whole ns, for `Quantiles`."""
+    return np.rint(np.asarray(latency_ms, dtype=np.float64) * 1e6).astype(np.int64)
 
 
 class _Sender:
@@ -660,7 +645,8 @@ class _Sender:
         make_helper_realtime()
         pub, get, message = self._pub, self._queue.get, self._message
         while (record := get()) is not None:
-            put(pub, *message(record))
+            payload, attachment = message(record)
+            pub.put(payload, attachment=attachment)
 
     def stop(self) -> None:
         """Send what is queued, then end the thread."""
@@ -734,12 +720,14 @@ class _Chores:
         first = self._rows_done
         self._rows_done += len(rows)
         timing = site.timing.drain() if site.timing is not None else None
+        latency = core.inbox.drain_latency()
+        site.latency.add(_ns(latency))
         files = site.files
         if files is not None:
             self._pending.append(data)
             if timing is not None:
                 self._pending_timing.append(timing)
-            self._pending_latency.append(core.inbox.drain_latency())
+            self._pending_latency.append(latency)
         if self.telemetry_pub is not None:
             self._send_telemetry(first, data, timing, final)
         every = site.opts.flush_every

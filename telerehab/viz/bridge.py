@@ -41,10 +41,14 @@ log = logging.getLogger(__name__)
 FINAL_WAIT_S = 3.0
 # with no stop request: how long after every sender has left the bridge keeps going [s]
 LINGER_S = 1.0
-# rows are logged in blocks of at least this many per site, or at least this often [s]: a
+# rows are logged in blocks of at least this many per sender, or at least this often [s]: a
 # Rerun send per 10-row batch would cost more than the rows
 LOG_ROWS = 100
 LOG_PERIOD_S = 0.1
+# into a file (--rerun save), in blocks of 1 s: a viewer can follow the file as it grows,
+# and bigger chunks make it a third smaller and quicker to load than 0.1 s ones
+SAVE_LOG_ROWS = 1000
+SAVE_LOG_PERIOD_S = 1.0
 SITES = ("master", "slave")
 
 
@@ -67,6 +71,9 @@ class Bridge:
         self.zenoh_opts = zenoh_opts
         self._stop = StopFlag(stop)
         self._viewer = (spec, session, run_id, relay)
+        saved = spec.mode == "save"
+        self.log_rows = SAVE_LOG_ROWS if saved else LOG_ROWS
+        self.log_period_s = SAVE_LOG_PERIOD_S if saved else LOG_PERIOD_S
         # the recording, opened once the bridge listens (`_open_recording`)
         self.viz: Any = None
         self._energy: Any = None
@@ -83,7 +90,7 @@ class Bridge:
         self._settings: dict[str, str] = {}
         self._next_seq: dict[tuple[str, int], int] = {}
         self.gaps: Counter[str] = Counter()
-        # rows waiting to be logged, per site: (columns, wall_ns or None) blocks
+        # rows waiting to be logged, per sender: (columns, rows, wall_ns or None) blocks
         self._pending: dict[str, list[tuple[tuple[str, ...], np.ndarray, np.ndarray | None]]] = {}
         self._last_log = time.monotonic()
         # the longest the queue of batches waiting to be logged got (falling behind shows here)
@@ -114,6 +121,10 @@ class Bridge:
             kind=kind,
             # the safety lane and its events from the slave's `safety` column, one per change
             safety_events_from_rows=True,
+            # no RRD footer: it indexes every chunk, and the file sink holds that index in
+            # memory until the end (~2.5 kB a chunk; in 0.1 s blocks the bridge grew by
+            # 0.65 MB/s). The file is a whole RRD stream; `rerun rrd optimize` adds one.
+            footer=False,
         )
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
@@ -151,7 +162,7 @@ class Bridge:
             gone_since: float | None = None
             while True:
                 self._drain(timeout_s=0.05)
-                if time.monotonic() - self._last_log >= LOG_PERIOD_S:
+                if time.monotonic() - self._last_log >= self.log_period_s:
                     self._log_all()
                 for role in (*SITES, "netem"):
                     if member.alive(role):
@@ -211,11 +222,14 @@ class Bridge:
         data = np.frombuffer(batch.rows, dtype="<f8").reshape(-1, len(batch.columns))
         self.rows[role] += len(data)
         if role == "netem":
-            self._log_netem(batch, data)
-        elif len(data):
-            wall = None if batch.wall_ns is None else np.frombuffer(batch.wall_ns, dtype="<i8")
+            self._netem_settings(batch, data)
+        if len(data):
+            if role == "netem":  # the relay's rows carry no wall clock: when they came
+                wall = np.full(len(data), time.time_ns(), dtype=np.int64)
+            else:
+                wall = None if batch.wall_ns is None else np.frombuffer(batch.wall_ns, dtype="<i8")
             self._pending.setdefault(role, []).append((batch.columns, data, wall))
-            if sum(len(d) for _, d, _ in self._pending[role]) >= LOG_ROWS:
+            if sum(len(d) for _, d, _ in self._pending[role]) >= self.log_rows:
                 self._log_pending(role)
         if len(data) and "t_s" in batch.columns:
             self._last_row_t[role] = float(data[-1, batch.columns.index("t_s")])
@@ -241,6 +255,9 @@ class Bridge:
             walls = [w for _, _, w in same]
             if all(w is not None for w in walls):
                 cols["wall_ns"] = np.concatenate(walls)  # type: ignore[arg-type]
+            if role == "netem":
+                self._log_netem(cols)
+                continue
             self.viz.log_rows(role, cols)
             if self._energy is not None:
                 link = self._energy.update(**{role: cols})
@@ -263,21 +280,22 @@ class Bridge:
         for role in list(self._pending):
             self._log_pending(role)
 
-    def _log_netem(self, batch: Telemetry, data: np.ndarray) -> None:
-        cols = {c: data[:, i] for i, c in enumerate(batch.columns)}
-        if len(data):
-            t = cols["t_s"]
-            for d in DIRECTIONS:
-                self.viz.log_network(
-                    d,
-                    t,
-                    cols[f"{d}_latency_p50_ms"],
-                    cols[f"{d}_delivered"],
-                    cols[f"{d}_dropped"],
-                    cols[f"{d}_in_flight"],
-                    wall_ns=np.full(len(t), time.time_ns()),
-                )
-        t_now = float(cols["t_s"][-1]) if len(data) else None
+    def _log_netem(self, cols: dict[str, Any]) -> None:
+        t = cols["t_s"]
+        for d in DIRECTIONS:
+            self.viz.log_network(
+                d,
+                t,
+                cols[f"{d}_latency_p50_ms"],
+                cols[f"{d}_delivered"],
+                cols[f"{d}_dropped"],
+                cols[f"{d}_in_flight"],
+                wall_ns=cols["wall_ns"],
+            )
+
+    def _netem_settings(self, batch: Telemetry, data: np.ndarray) -> None:
+        """The link's settings, when they change (a reconfiguration shows as an event)."""
+        t_now = float(data[-1, batch.columns.index("t_s")]) if len(data) else None
         for d, text in batch.settings or ():
             if self._settings.get(d) != text:
                 self._settings[d] = text

@@ -854,8 +854,10 @@ def save_blueprint(
 
 
 def rerun_cli() -> list[str]:
-    """The command that runs the rerun CLI bundled with rerun-sdk in this interpreter."""
-    return [sys.executable, "-m", "rerun_cli"]
+    """The command that runs the rerun CLI bundled with rerun-sdk in this interpreter, exit
+    status included (`python -m rerun_cli` drops it: rerun-sdk 0.41 exits 0 whatever the CLI
+    returned, so a failed merge or verify looked fine)."""
+    return [sys.executable, "-c", "import sys, rerun_cli.__main__ as m; sys.exit(m.main())"]
 
 
 def recording_ids(path: Path) -> set[str]:
@@ -1132,8 +1134,11 @@ class RerunLogger:
         split_files: bool = True,
         kind: RunKind | None = None,
         safety_events_from_rows: bool = False,
+        footer: bool = True,
     ) -> None:
-        """`split_files=False` makes `save=PATH` write PATH itself (one process owns the run)."""
+        """`split_files=False` makes `save=PATH` write PATH itself (one process owns the run);
+        `footer=False` saves it without the RRD footer, whose index of every chunk the file
+        sink holds in memory until it is closed (for a process that logs for hours)."""
         if not _ROLE_RE.match(role):
             raise ConfigError(f"rerun role {role!r} must be 1-32 letters, digits, '_' or '-'")
         self.spec = spec
@@ -1150,6 +1155,7 @@ class RerunLogger:
         self.kind_given = kind is not None
         self.kind = kind or RunKind(reach_m=sum(link_lengths_m))
         self.safety_events_from_rows = safety_events_from_rows
+        self.footer = footer
         self.path: Path | None = None
         self.server_url: str | None = None
         self._H_true = self._two(H_true_kg)
@@ -1197,7 +1203,11 @@ class RerunLogger:
             path = role_path(spec.path, self.role) if split_files else spec.path
             path.parent.mkdir(parents=True, exist_ok=True)
             # the parts carry no blueprint: merge_recordings adds exactly one
-            rec.save(path, default_blueprint=None if split_files else blueprint)
+            rec.save(
+                path,
+                default_blueprint=None if split_files else blueprint,
+                write_footer=self.footer,
+            )
             self.path = path
             log.info("rerun: %s saves its part of the recording to %s", self.role, path)
         rec.send_recording_name(f"telerehab {self.session} {self.run_id}")

@@ -3,6 +3,7 @@ only passes the choice on to its viewer bridge starts fast."""
 
 from __future__ import annotations
 
+import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,6 +17,16 @@ DEFAULT_URL = "rerun+http://127.0.0.1:9876/proxy"
 DEFAULT_GRPC_PORT = 9876
 _URL_RE = re.compile(r"^rerun(\+https?)?://[^/\s]+/proxy$")
 VALID_FORMS = "off | spawn | connect | connect=URL | serve | serve=PORT | save=PATH.rrd"
+# the viewer bridge runs at this niceness: on a host it shares with a site or the relay, a
+# viewer must never take a CPU from them (the loops run in SCHED_FIFO, their Zenoh threads not)
+VIZ_NICE = 10
+
+
+def be_nice(pid: int = 0) -> None:
+    """Make a viewer process (0: this one) at least VIZ_NICE nice."""
+    now = os.getpriority(os.PRIO_PROCESS, pid)
+    if now < VIZ_NICE:
+        os.setpriority(os.PRIO_PROCESS, pid, VIZ_NICE)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

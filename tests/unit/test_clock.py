@@ -96,11 +96,37 @@ def test_draining_keeps_every_tick_once() -> None:
         timing.record(k * MS, k * MS + 50_000)
         if k % 10 == 9:
             parts.append(timing.drain())
-    assert len(timing) == 80 and timing.summary()["ticks"] == 0  # nothing left in memory
+    assert len(timing) == 80 and timing.arrays()["start_ns"].size == 0  # none kept
     merged = {n: np.concatenate([p[n] for p in parts]) for n in parts[0]}
     assert np.array_equal(merged["deadline_ns"], np.arange(80) * MS)
     first = {n: v[:50] for n, v in merged.items()}
     assert timing_summary(first, MS) == whole
+    # what the drained blocks came to is what all the ticks in one block come to
+    assert timing.summary() == timing_summary(merged, MS) and timing.summary()["ticks"] == 80
+
+
+def test_a_stall_across_drained_blocks_is_one_stall() -> None:
+    """The blocks a long run drains cut a stall in two, and the jitter between them."""
+    late = {k: 8 * MS for k in range(28, 35)}  # ticks 28-34 wake 8 ms late, 35 4 ms
+    late[35] = 4 * MS
+    starts = [k * MS + late.get(k, 0) for k in range(60)]
+    timing = ticks(starts[:28], [100_000] * 28)
+    for k in range(28, 60):
+        if k in (28, 31, 45):  # the stall's first gap, and the stall, across drains
+            timing.drain()
+        timing.record(starts[k], starts[k] + 100_000)
+    t = timing.summary()
+    assert t["stall_count"] == 1 and t["stalls"] == [{"tick": 28, "late_ms": 8.0}]
+    assert t["period_jitter_us"]["max"] == 8_000.0  # only the gap into the stall is 8 ms
+    assert t == timing_summary({n: np.array(v) for n, v in _times(starts).items()}, MS)
+
+
+def _times(starts: list[int]) -> dict[str, list[int]]:
+    return {
+        "start_ns": starts,
+        "end_ns": [s + 100_000 for s in starts],
+        "deadline_ns": [k * MS for k in range(len(starts))],
+    }
 
 
 def test_cpus_awake_holds_a_zero_latency_request_while_in_the_block(tmp_path: Path) -> None:

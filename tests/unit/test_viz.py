@@ -209,6 +209,28 @@ def test_master_and_slave_rows_are_saved_with_matching_counts(tmp_path: Path) ->
     assert entry.recording_id == recording_id_for("s", "r")
 
 
+def test_a_recording_saved_without_footer_holds_every_row(tmp_path: Path) -> None:
+    """The viewer bridge's file (footer=False): the rows are all there, but no index of its
+    chunks (which the file sink would hold in memory until the end)."""
+    n = 1000
+    for footer in (True, False):
+        spec = save_spec(tmp_path / f"f{footer}.rrd")
+        with RerunLogger(spec, role="viz", session="s", run_id="r", wall_clock=False,
+                         split_files=False, footer=footer) as lg:  # fmt: skip
+            for b in batches(synthetic(SLAVE_COLUMNS, n), 100):
+                lg.log_rows("slave", b)
+        counts = temporal_rows(spec.path)
+        assert all(counts[f"/{p}"] == n for p in entity_paths("slave"))
+        done = subprocess.run(
+            [*rerun_cli(), "rrd", "verify", str(spec.path)],
+            capture_output=True,
+            text=True,
+            timeout=CLI_TIMEOUT_S,
+        )
+        assert (done.returncode == 0) == footer, done.stderr
+        assert footer or "footer" in done.stderr.lower() + done.stdout.lower()
+
+
 def test_prefixed_columns_and_missing_columns(tmp_path: Path) -> None:
     cols = synthetic(MASTER_COLUMNS, 50)
     prefixed = {("t_s" if k == "t_s" else f"master.{k}"): v for k, v in cols.items()}
