@@ -143,10 +143,7 @@ class Relay:
     def _forward(self, direction: str, items: list[tuple[bytes, bytes | None]]) -> None:
         pub = self._pubs[direction]
         for payload, attachment in items:
-            if attachment is None:
-                pub.put(payload)
-            else:
-                pub.put(payload, attachment=attachment)
+            pub.put(payload, attachment=attachment)  # None: no attachment
         self.forwarded[direction] += len(items)
 
     def _on_realtime(self, direction: str) -> Callable[[zenoh.Sample], None]:
@@ -222,11 +219,7 @@ class Relay:
         # one message per site per tick: the grant carries the states delivered with it
         for role, pub in self._grants.items():
             grant = encode(Grant(k, self._delivered[role], tuple(grants[role])))
-            att = self._auth.grant_attachment(role, k, grant)
-            if att is None:
-                pub.put(grant)
-            else:
-                pub.put(grant, attachment=att)
+            pub.put(grant, attachment=self._auth.grant_attachment(role, k, grant))
         if self.tick >= self.cfg.run.n_ticks:
             self._wait.done.set()
 

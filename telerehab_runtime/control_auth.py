@@ -376,10 +376,7 @@ class HelloLink:
     def publish(self) -> None:
         with self._lock:
             payload, att = self.handshake.make_hello()
-            if att is None:
-                self._pub.put(payload)
-            else:
-                self._pub.put(payload, attachment=att)
+            self._pub.put(payload, attachment=att)
 
     def run(self, timeout_s: float, stop: threading.Event | None = None) -> None:
         """Until every party answered: KeyMismatch when one only sends bad hellos,

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -31,7 +32,15 @@ def free_port() -> int:
 class Process:
     """One child process with captured output; ready when it prints its readiness line."""
 
-    def __init__(self, name: str, args: list[str], *, prefix: list[str] | None = None) -> None:
+    def __init__(
+        self,
+        name: str,
+        args: list[str],
+        *,
+        prefix: list[str] | None = None,
+        env: dict[str, str] | None = None,
+        cwd: Path | None = None,
+    ) -> None:
         self.name = name
         self.args = args
         self.lines: list[str] = []
@@ -41,8 +50,9 @@ class Process:
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
             text=True,
+            cwd=cwd,
             start_new_session=True,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+            env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})},
         )
         self._pump = threading.Thread(target=self._read, daemon=True)
         self._pump.start()
@@ -68,6 +78,24 @@ class Process:
             if time.monotonic() > deadline:
                 raise AssertionError(f"{self.name} not ready in {timeout_s} s:\n{self.output}")
 
+    def wait_for(self, pattern: str, count: int = 1, timeout_s: float = 30.0) -> re.Match[str]:
+        """The count-th output line matching the pattern (polls the lines read so far)."""
+        regex = re.compile(pattern)
+        deadline = time.monotonic() + timeout_s
+        while True:
+            found = [m for line in list(self.lines) if (m := regex.search(line))]
+            if len(found) >= count:
+                return found[count - 1]
+            if self.popen.poll() is not None and not self._pump.is_alive():
+                raise AssertionError(
+                    f"{self.name} exited ({self.popen.returncode}):\n{self.output}"
+                )
+            if time.monotonic() > deadline:
+                raise AssertionError(
+                    f"{self.name}: no {pattern!r} in {timeout_s} s:\n{self.output}"
+                )
+            time.sleep(0.02)  # polls the lines the pump thread has read
+
     def wait(self, timeout_s: float = 60.0) -> int:
         try:
             code = self.popen.wait(timeout_s)
@@ -80,8 +108,10 @@ class Process:
         return code
 
     def signal(self, sig: int) -> None:
+        """`sig` to the child's process group (nothing once it has exited)."""
         if self.popen.poll() is None:
-            os.killpg(self.popen.pid, sig)
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(self.popen.pid, sig)
 
     def kill(self) -> None:
         if self.popen.poll() is None:

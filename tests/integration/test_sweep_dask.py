@@ -7,11 +7,9 @@ namespaces, wait for their readiness lines (never a fixed sleep) and end them by
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import json
 import os
-import re
 import shutil
 import signal
 import subprocess
@@ -28,7 +26,7 @@ from common.errors import ConfigError, TransportError
 from telerehab import sweep_cluster
 from telerehab.sweep import parse_sweep, run_sweep
 from telerehab.sweep_cluster import ClusterRunner
-from tests.support import free_port
+from tests.support import Process, free_port
 
 REPO = Path(__file__).resolve().parents[2]
 WALL_COLUMNS = ("wall_s",)
@@ -226,8 +224,8 @@ def test_scheduler_refuses_jobs_and_zenoh(tmp_path: Path) -> None:
 # --------------------------------------------------------------------------- dask CLI processes
 
 
-class DaskProc:
-    """`python -m dask ROLE ...` in its own session; its output lines, matched by regex."""
+class DaskProc(Process):
+    """`python -m dask ROLE ...` (or another module) in its own session, run from the repo."""
 
     def __init__(
         self,
@@ -238,67 +236,7 @@ class DaskProc:
         env: dict[str, str] | None = None,
         cwd: Path | None = None,
     ) -> None:
-        self.name = name
-        self.lines: list[str] = []
-        self.popen = subprocess.Popen(
-            [*(prefix or []), sys.executable, "-m", *args],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-            cwd=cwd or REPO,
-            start_new_session=True,
-            env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})},
-        )
-        self._pump = threading.Thread(target=self._read, daemon=True)
-        self._pump.start()
-
-    def _read(self) -> None:
-        assert self.popen.stdout is not None
-        for line in self.popen.stdout:
-            self.lines.append(line.rstrip("\n"))
-
-    @property
-    def output(self) -> str:
-        return "\n".join(self.lines)
-
-    def wait_for(self, pattern: str, count: int = 1, timeout_s: float = 30.0) -> re.Match[str]:
-        """The count-th output line matching the pattern (polls the lines read so far)."""
-        regex = re.compile(pattern)
-        deadline = time.monotonic() + timeout_s
-        while True:
-            found = [m for line in list(self.lines) if (m := regex.search(line))]
-            if len(found) >= count:
-                return found[count - 1]
-            if self.popen.poll() is not None and not self._pump.is_alive():
-                raise AssertionError(
-                    f"{self.name} exited ({self.popen.returncode}):\n{self.output}"
-                )
-            if time.monotonic() > deadline:
-                raise AssertionError(
-                    f"{self.name}: no {pattern!r} in {timeout_s} s:\n{self.output}"
-                )
-            time.sleep(0.02)
-
-    def wait(self, timeout_s: float = 60.0) -> int:
-        try:
-            code = self.popen.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            self.kill()
-            raise AssertionError(
-                f"{self.name} did not finish in {timeout_s} s:\n{self.output}"
-            ) from None
-        self._pump.join(5)
-        return code
-
-    def signal_group(self, sig: int) -> None:
-        if self.popen.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(self.popen.pid, sig)
-
-    def kill(self) -> None:
-        self.signal_group(signal.SIGKILL)
-        with contextlib.suppress(subprocess.TimeoutExpired):
-            self.popen.wait(10)
+        super().__init__(name, ["-m", *args], prefix=prefix, env=env, cwd=cwd or REPO)
 
 
 class DaskCluster:
@@ -371,7 +309,7 @@ class DaskCluster:
         last = [p for p in self.all if p.name == "scheduler"]
         for group in ([p for p in self.all if p not in last], last):
             for proc in group:
-                proc.signal_group(signal.SIGTERM)
+                proc.signal(signal.SIGTERM)
             deadline = time.monotonic() + 10
             for proc in group:
                 try:
@@ -564,7 +502,7 @@ def test_worker_killed_mid_row_every_row_exactly_once(
                 break
             assert runner.is_alive() and time.monotonic() < deadline, result
             time.sleep(0.005)
-        victim.signal_group(signal.SIGKILL)
+        victim.signal(signal.SIGKILL)
         victim.popen.wait(10)
         runner.join(90)
         assert not runner.is_alive(), "the sweep did not finish after the worker died"
