@@ -18,6 +18,8 @@ from common.quantiles import Quantiles
 
 # stalls listed in a timing summary (all are counted)
 MAX_LISTED_STALLS = 50
+# tick times queued before they are digested (`TimingStats`)
+FOLD_TICKS = 1000
 
 
 class Pacer:
@@ -114,7 +116,9 @@ class TickTiming:
 
 class TimingStats:
     """What blocks of tick times (`TickTiming.arrays`, in order) come to, in fixed memory:
-    exact counts, stalls and maxima; percentiles to ~0.1 % (`common.quantiles`)."""
+    exact counts, stalls and maxima; percentiles to ~0.1 % (`common.quantiles`). Blocks are
+    queued and digested FOLD_TICKS at a time (a 10-tick block cost ~250 µs of a helper
+    thread, GIL held, every 10 ms)."""
 
     def __init__(self, period_ns: int, stall_ms: float = 5.0) -> None:
         self.period_ns = period_ns
@@ -129,8 +133,11 @@ class TimingStats:
         self.stalls: list[dict[str, Any]] = []
         self.stall_count = 0
         self._open: dict[str, Any] | None = None
+        self._queue: list[dict[str, np.ndarray]] = []
+        self._queued = 0
 
     def copy(self) -> TimingStats:
+        self._fold()
         out = TimingStats(self.period_ns, self.stall_ms)
         out.ticks, out.misses, out._last_start = self.ticks, self.misses, self._last_start
         out.jitter, out.late, out.work = self.jitter.copy(), self.late.copy(), self.work.copy()
@@ -140,11 +147,22 @@ class TimingStats:
         return out
 
     def add(self, a: dict[str, np.ndarray]) -> None:
-        """Fold in the next block of ticks: start, end and deadline times [ns]."""
-        start, end, deadline = a["start_ns"], a["end_ns"], a["deadline_ns"]
-        n = len(start)
-        if n == 0:
+        """Queue the next block of ticks: start, end and deadline times [ns]."""
+        if len(a["start_ns"]):
+            self._queue.append(a)
+            self._queued += len(a["start_ns"])
+            if self._queued >= FOLD_TICKS:
+                self._fold()
+
+    def _fold(self) -> None:
+        if not self._queue:
             return
+        start, end, deadline = (
+            np.concatenate([b[name] for b in self._queue])
+            for name in ("start_ns", "end_ns", "deadline_ns")
+        )
+        self._queue, self._queued = [], 0
+        n = len(start)
         late = start - deadline
         self.late.add(late)
         self.work.add(end - start)
@@ -173,16 +191,16 @@ class TimingStats:
     def summary(self) -> dict[str, Any]:
         """Miss rate, jitter, lateness and work percentiles, and the stalls longer than
         stall_ms."""
-        n = self.ticks
+        done = self.copy()
+        n = done.ticks
         if n == 0:
             return {"ticks": 0, "deadline_misses": 0, "deadline_miss_rate": None}
-        done = self.copy()
         done._close()
         jitter = done.jitter if done.jitter.count else _zero()
         return {
             "ticks": n,
-            "deadline_misses": self.misses,
-            "deadline_miss_rate": self.misses / n,
+            "deadline_misses": done.misses,
+            "deadline_miss_rate": done.misses / n,
             "period_jitter_us": _us(jitter),
             "wake_lateness_us": _us(done.late),
             # the control thread's work per tick: wake-up to the end of its step

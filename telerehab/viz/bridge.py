@@ -92,7 +92,8 @@ class Bridge:
         self.gaps: Counter[str] = Counter()
         # rows waiting to be logged, per sender: (columns, rows, wall_ns or None) blocks
         self._pending: dict[str, list[tuple[tuple[str, ...], np.ndarray, np.ndarray | None]]] = {}
-        self._last_log = time.monotonic()
+        # when each sender's rows were last logged [s, monotonic]
+        self._last_log: dict[str, float] = {}
         # the longest the queue of batches waiting to be logged got (falling behind shows here)
         self.max_queue = 0
 
@@ -162,8 +163,7 @@ class Bridge:
             gone_since: float | None = None
             while True:
                 self._drain(timeout_s=0.05)
-                if time.monotonic() - self._last_log >= self.log_period_s:
-                    self._log_all()
+                self._log_due(time.monotonic())
                 for role in (*SITES, "netem"):
                     if member.alive(role):
                         seen.add(role)
@@ -263,7 +263,7 @@ class Bridge:
                 link = self._energy.update(**{role: cols})
                 if len(link["t_s"]):
                     self.viz.log_rows("link", link)
-        self._last_log = time.monotonic()
+        self._last_log[role] = time.monotonic()
 
     def _end_lane(self) -> None:
         """The slave always brakes at the end (STOPPED); at a normal end no row shows it."""
@@ -275,6 +275,13 @@ class Bridge:
             return
         t_end = self._last_row_t.get("slave", 0.0) + self.cfg.run.dt_s
         self.viz.log_safety_transition(t_end, SAFETY_STATES[int(last)], "STOPPED", "end of run")
+
+    def _log_due(self, now: float) -> None:
+        """Log the rows of every sender that has waited log_period_s (the relay's 10 rows a
+        second, say, while the sites' rows fill their blocks)."""
+        for role in list(self._pending):
+            if now - self._last_log.setdefault(role, now) >= self.log_period_s:
+                self._log_pending(role)
 
     def _log_all(self) -> None:
         for role in list(self._pending):

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from telerehab_runtime import clock
 from telerehab_runtime.clock import Pacer, TickTiming, timing_summary
 
 MS = 1_000_000
@@ -105,8 +106,10 @@ def test_draining_keeps_every_tick_once() -> None:
     assert timing.summary() == timing_summary(merged, MS) and timing.summary()["ticks"] == 80
 
 
-def test_a_stall_across_drained_blocks_is_one_stall() -> None:
+@pytest.mark.parametrize("fold", [1, 1000], ids=["digested-block-by-block", "queued"])
+def test_a_stall_across_drained_blocks_is_one_stall(monkeypatch: pytest.MonkeyPatch, fold: int):
     """The blocks a long run drains cut a stall in two, and the jitter between them."""
+    monkeypatch.setattr(clock, "FOLD_TICKS", fold)
     late = {k: 8 * MS for k in range(28, 35)}  # ticks 28-34 wake 8 ms late, 35 4 ms
     late[35] = 4 * MS
     starts = [k * MS + late.get(k, 0) for k in range(60)]

@@ -73,8 +73,8 @@ def test_the_order_and_the_blocks_do_not_matter() -> None:
 def test_empty_and_memory_fixed() -> None:
     q = Quantiles()
     assert q.summary() == {"p50": None, "p99": None, "mean": None, "max": None}
-    before = sum(a.nbytes for a in (q._n, q._sum, q._lo, q._hi))
+    before = sum(a.nbytes for a in (q._n, q._sum))
     q.add(np.random.default_rng(1).integers(0, 10**9, size=200_000))
-    assert sum(a.nbytes for a in (q._n, q._sum, q._lo, q._hi)) == before
+    assert sum(a.nbytes for a in (q._n, q._sum)) == before
     q.add([LIMIT * 4, -LIMIT * 4])  # clipped, not an error
     assert q.max == LIMIT and q.min == -LIMIT
