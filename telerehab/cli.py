@@ -459,6 +459,15 @@ def _version() -> str:
         return "(not installed)"
 
 
+class _Version(argparse.Action):
+    """--version, looked up only when asked (the package metadata costs ~20 ms to read,
+    which every `telerehab run` would pay before it starts its processes)."""
+
+    def __call__(self, parser: argparse.ArgumentParser, *_: object) -> None:
+        print(f"{parser.prog} {_version()}")  # to stdout, as argparse's own version action
+        parser.exit()
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="telerehab",
@@ -466,7 +475,7 @@ def build_parser() -> argparse.ArgumentParser:
         "impedance slave, netem relay, over Zenoh.",
     )
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
-    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    parser.add_argument("--version", action=_Version, nargs=0, help="show the version and exit")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser(
@@ -628,7 +637,7 @@ def build_parser() -> argparse.ArgumentParser:
         "Runs on any host that reaches the session; the control processes never call Rerun.",
         epilog="Example: telerehab viz --session clinic1 -e tcp/10.0.0.2:7447 --rerun spawn",
     )
-    from telerehab.viz.bridge import build_parser as build_viz_parser
+    from telerehab.viz.spec import build_parser as build_viz_parser
 
     build_viz_parser(p)
     p.set_defaults(func=_cmd_viz)

@@ -309,40 +309,6 @@ class Bridge:
                 self.viz.log_netem_settings(d, text or "(none)", sim_time_s=t_now)
 
 
-def build_parser(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """`telerehab viz`'s arguments (added to the CLI's sub-parser)."""
-    from telerehab_runtime.options import add_config_args
-
-    add_config_args(p)
-    p.add_argument(
-        "--session", default="default", metavar="NAME", help="session (default: %(default)s)"
-    )
-    p.add_argument(
-        "-e",
-        "--connect",
-        action="append",
-        default=[],
-        metavar="ENDPOINT",
-        help="a Zenoh endpoint of the session (the relay's, or the listening site's)",
-    )
-    p.add_argument(
-        "-l", "--listen", action="append", default=[], metavar="ENDPOINT", help=argparse.SUPPRESS
-    )
-    p.add_argument(
-        "--rerun",
-        default="spawn",
-        metavar="SPEC",
-        help="where the recording goes: spawn (a local viewer, default), connect[=URL], "
-        "serve[=PORT], save=PATH.rrd",
-    )
-    p.add_argument("--run-id", metavar="ID", help="the recording's run id (default: the time)")
-    p.add_argument(
-        "--direct", action="store_true", help="the sites talk directly (no relay, no network tab)"
-    )
-    p.add_argument("--peer-timeout", type=float, default=30.0, metavar="S", help=argparse.SUPPRESS)
-    return p
-
-
 def bridge_from_args(
     args: argparse.Namespace, stop: threading.Event | None = None
 ) -> Callable[[], dict[str, Any]]:

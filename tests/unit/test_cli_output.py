@@ -69,3 +69,12 @@ def test_tables_to_a_pipe_use_a_wide_console(
 def test_columns_from_the_environment_win(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("COLUMNS", "100")
     assert make_console().width == 100
+
+
+def test_version_is_looked_up_when_asked(capsys: pytest.CaptureFixture[str]) -> None:
+    from importlib.metadata import version
+
+    with pytest.raises(SystemExit) as done:
+        cli.main(["--version"])
+    assert done.value.code == 0
+    assert capsys.readouterr().out.strip() == f"telerehab {version('telerehab')}"
