@@ -46,7 +46,8 @@ LINGER_S = 1.0
 LOG_ROWS = 100
 LOG_PERIOD_S = 0.1
 # into a file (--rerun save), in blocks of 1 s: a viewer can follow the file as it grows,
-# and bigger chunks make it a third smaller and quicker to load than 0.1 s ones
+# and the bigger chunks make it a third smaller than 0.1 s blocks (0.84 instead of 1.29 MB
+# per second of run) and quicker to load
 SAVE_LOG_ROWS = 1000
 SAVE_LOG_PERIOD_S = 1.0
 SITES = ("master", "slave")
