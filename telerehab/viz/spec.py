@@ -1,9 +1,11 @@
-"""The `--rerun` choice, parsed without importing rerun (which takes ~0.5 s): a launcher that
-only passes the choice on to its viewer bridge starts fast."""
+"""What a launcher needs of the viewer side without importing rerun (~0.5 s), numpy or Zenoh:
+the `--rerun` choice, `telerehab viz`'s arguments and the bridge's niceness. A launcher that
+only passes them on to its viewer bridge starts fast."""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import re
 from dataclasses import dataclass
@@ -24,10 +26,10 @@ VIZ_NICE = 10
 
 
 def be_nice(pid: int = 0) -> None:
-    """Make a viewer process (0: this one) at least VIZ_NICE nice."""
-    now = os.getpriority(os.PRIO_PROCESS, pid)
-    if now < VIZ_NICE:
-        os.setpriority(os.PRIO_PROCESS, pid, VIZ_NICE)
+    """Make a viewer process (0: this one) at least VIZ_NICE nice (nothing if it is gone)."""
+    with contextlib.suppress(ProcessLookupError):
+        if os.getpriority(os.PRIO_PROCESS, pid) < VIZ_NICE:
+            os.setpriority(os.PRIO_PROCESS, pid, VIZ_NICE)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

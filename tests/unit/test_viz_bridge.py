@@ -83,3 +83,21 @@ def test_every_sender_is_logged_in_blocks_at_least_once_a_block(
     times = [t for _, t in m2s]
     # the relay's rows wait a block at the most, however often the site's blocks go out
     assert max(np.diff([0.0, *times])) <= block_s + 0.02
+
+
+def test_the_bridge_is_made_nice_from_outside_and_a_gone_one_is_no_error() -> None:
+    import os
+    import subprocess
+    import sys
+
+    from telerehab.viz.spec import VIZ_NICE, be_nice
+
+    child = subprocess.Popen([sys.executable, "-c", "import sys; sys.stdin.read()"],
+                             stdin=subprocess.PIPE)  # fmt: skip
+    try:
+        before = os.getpriority(os.PRIO_PROCESS, child.pid)
+        be_nice(child.pid)
+        assert os.getpriority(os.PRIO_PROCESS, child.pid) == max(before, VIZ_NICE)
+    finally:
+        child.communicate(b"")
+    be_nice(child.pid)  # reaped: no such process any more
