@@ -15,6 +15,7 @@ from common.errors import ConfigError, TelerehabError, TransportError
 from telerehab_runtime.options import (
     ENV_KEY,
     add_config_args,
+    add_session_args,
     add_set_arg,
     resolve_config,
     with_netem_args,
@@ -430,17 +431,7 @@ def _add_rerun_arg(p: argparse.ArgumentParser) -> None:
 
 
 def _add_endpoint_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--session", default="default", metavar="NAME", help="session (default: %(default)s)"
-    )
-    p.add_argument(
-        "-e",
-        "--connect",
-        action="append",
-        default=[],
-        metavar="ENDPOINT",
-        help="the relay's Zenoh endpoint, e.g. tcp/127.0.0.1:7447",
-    )
+    add_session_args(p, "the relay's Zenoh endpoint, e.g. tcp/127.0.0.1:7447")
     p.add_argument("--timeout", type=float, default=5.0, metavar="S", help="(default: %(default)s)")
     p.add_argument(
         "--key-file",

@@ -190,23 +190,27 @@ class TimingStats:
 
     def summary(self) -> dict[str, Any]:
         """Miss rate, jitter, lateness and work percentiles, and the stalls longer than
-        stall_ms."""
-        done = self.copy()
-        n = done.ticks
+        stall_ms (a stall still going at the last tick counts)."""
+        self._fold()
+        n = self.ticks
         if n == 0:
             return {"ticks": 0, "deadline_misses": 0, "deadline_miss_rate": None}
-        done._close()
-        jitter = done.jitter if done.jitter.count else _zero()
+        stalls, count = [dict(s) for s in self.stalls], self.stall_count
+        if self._open is not None:
+            count += 1
+            if len(stalls) < MAX_LISTED_STALLS:
+                stalls.append({"tick": self._open["tick"], "late_ms": self._open["late_ms"]})
+        jitter = self.jitter if self.jitter.count else _zero()
         return {
             "ticks": n,
-            "deadline_misses": done.misses,
-            "deadline_miss_rate": done.misses / n,
+            "deadline_misses": self.misses,
+            "deadline_miss_rate": self.misses / n,
             "period_jitter_us": _us(jitter),
-            "wake_lateness_us": _us(done.late),
+            "wake_lateness_us": _us(self.late),
             # the control thread's work per tick: wake-up to the end of its step
-            "work_us": _us(done.work),
-            "stalls": done.stalls,
-            "stall_count": done.stall_count,
+            "work_us": _us(self.work),
+            "stalls": stalls,
+            "stall_count": count,
         }
 
 

@@ -72,6 +72,17 @@ def add_config_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, metavar="N", help="seed of every random choice")
 
 
+def add_session_args(p: argparse.ArgumentParser, connect_help: str) -> None:
+    """--session and -e/--connect (repeatable), as a tool that joins a running session takes
+    them (`telerehab viz`, `telerehab netem set/stats`)."""
+    p.add_argument(
+        "--session", default="default", metavar="NAME", help="session (default: %(default)s)"
+    )
+    p.add_argument(
+        "-e", "--connect", action="append", default=[], metavar="ENDPOINT", help=connect_help
+    )
+
+
 def add_zenoh_args(p: argparse.ArgumentParser, default_mode: str) -> None:
     """--session, -l/--listen, -e/--connect, --mode, --zenoh-config, --no-low-latency."""
     g = p.add_argument_group("zenoh")

@@ -119,20 +119,10 @@ def parse_rerun_spec(text: str) -> RerunSpec:
 def build_parser(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """`telerehab viz`'s arguments (added to the CLI's sub-parser); here, not beside the
     bridge, so that building the CLI imports neither numpy nor Zenoh."""
-    from telerehab_runtime.options import add_config_args
+    from telerehab_runtime.options import add_config_args, add_session_args
 
     add_config_args(p)
-    p.add_argument(
-        "--session", default="default", metavar="NAME", help="session (default: %(default)s)"
-    )
-    p.add_argument(
-        "-e",
-        "--connect",
-        action="append",
-        default=[],
-        metavar="ENDPOINT",
-        help="a Zenoh endpoint of the session (the relay's, or the listening site's)",
-    )
+    add_session_args(p, "a Zenoh endpoint of the session (the relay's, or the listening site's)")
     p.add_argument(
         "-l", "--listen", action="append", default=[], metavar="ENDPOINT", help=argparse.SUPPRESS
     )

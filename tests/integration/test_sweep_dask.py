@@ -224,19 +224,9 @@ def test_scheduler_refuses_jobs_and_zenoh(tmp_path: Path) -> None:
 # --------------------------------------------------------------------------- dask CLI processes
 
 
-class DaskProc(Process):
+def dask_proc(name: str, args: list[str], *, cwd: Path | None = None, **kw: Any) -> Process:
     """`python -m dask ROLE ...` (or another module) in its own session, run from the repo."""
-
-    def __init__(
-        self,
-        name: str,
-        args: list[str],
-        *,
-        prefix: list[str] | None = None,
-        env: dict[str, str] | None = None,
-        cwd: Path | None = None,
-    ) -> None:
-        super().__init__(name, ["-m", *args], prefix=prefix, env=env, cwd=cwd or REPO)
+    return Process(name, ["-m", *args], cwd=cwd or REPO, **kw)
 
 
 class DaskCluster:
@@ -244,11 +234,11 @@ class DaskCluster:
 
     def __init__(self, tmp: Path) -> None:
         self.tmp = tmp
-        self.all: list[DaskProc] = []
+        self.all: list[Process] = []
         self.address = ""
 
-    def start(self, name: str, *args: str, **kw: Any) -> DaskProc:
-        proc = DaskProc(name, list(args), **kw)
+    def start(self, name: str, *args: str, **kw: Any) -> Process:
+        proc = dask_proc(name, list(args), **kw)
         self.all.append(proc)
         return proc
 
@@ -269,7 +259,7 @@ class DaskCluster:
         self.address = proc.wait_for(r"Scheduler at:\s+(tcp://\S+)").group(1)
         return self.address
 
-    def worker(self, host: str = "127.0.0.1", *, wait: bool = True, **kw: Any) -> DaskProc:
+    def worker(self, host: str = "127.0.0.1", *, wait: bool = True, **kw: Any) -> Process:
         """One single-threaded worker process (no nanny: its PID is the worker)."""
         proc = self.start(
             f"worker{len(self.all)}",
@@ -290,7 +280,7 @@ class DaskCluster:
             proc.wait_for(r"Registered to:")
         return proc
 
-    def sweep(self, sweep_file: Path, out: Path, prefix: list[str] | None = None) -> DaskProc:
+    def sweep(self, sweep_file: Path, out: Path, prefix: list[str] | None = None) -> Process:
         return self.start(
             "sweep",
             "telerehab.cli",
