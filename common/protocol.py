@@ -654,3 +654,90 @@ class Inbox:
     def counters(self) -> dict[str, Any]:
         """arrived, accepted and the drops by reason, for metrics.json."""
         return {"arrived": self.arrived, "accepted": self.accepted, "rejected": dict(self.drops)}
+
+
+# --- the telemetry sync (a site leaving, and the viewer bridge) --------------------------
+
+# the bridge remembers at most this many missing batch numbers per sender [batches]
+MAX_MISSING_BATCHES = 1024
+
+
+def encode_sync_query(role: str, boot: int, since: int) -> bytes:
+    """A site's `telemetry_sync` query: which of my batches from `since` on do you lack?"""
+    return msgpack.packb([role, boot, since])
+
+
+def decode_sync_query(payload: bytes) -> tuple[str, int, int | None]:
+    """(role, boot, since) of a sync query; `since` is None in the two-element form."""
+    try:
+        body = msgpack.unpackb(payload, use_list=False)
+    except (ValueError, msgpack.UnpackException, TypeError) as exc:
+        raise ProtocolError("undecodable", type(exc).__name__) from None
+    if type(body) is not tuple or len(body) not in (2, 3):
+        raise ProtocolError("wrong_type", "expected [role, boot] or [role, boot, since]")
+    role, boot, *rest = body
+    since = rest[0] if rest else None
+    if type(role) is not str or type(boot) is not int or not (since is None or type(since) is int):
+        raise ProtocolError("wrong_type", "expected [role: str, boot: int, since: int]")
+    return role, boot, since
+
+
+def encode_sync_reply(newest: int, missing: tuple[int, ...] | list[int]) -> bytes:
+    """The bridge's answer: the newest seq it holds (-1: none) and the older ones it lacks."""
+    return msgpack.packb([newest, list(missing)])
+
+
+def decode_sync_reply(payload: bytes) -> tuple[int, tuple[int, ...]]:
+    """(newest, missing) of a sync reply; a bare int (an older bridge) has none missing."""
+    try:
+        body = msgpack.unpackb(payload, use_list=False)
+    except (ValueError, msgpack.UnpackException, TypeError) as exc:
+        raise ProtocolError("undecodable", type(exc).__name__) from None
+    if type(body) is int:
+        return body, ()
+    if (
+        type(body) is not tuple
+        or len(body) != 2
+        or type(body[0]) is not int
+        or type(body[1]) is not tuple
+        or not all(type(s) is int for s in body[1])
+    ):
+        raise ProtocolError("wrong_type", "expected [newest: int, missing: [int]]")
+    return body[0], body[1]
+
+
+def lacking_batches(kept: dict[int, Any], newest: int, missing: tuple[int, ...]) -> list[int]:
+    """Of the batches a sender still keeps (by seq), those a sync reply says the bridge does
+    not hold: the missing ones and every one after its newest, oldest first."""
+    return sorted({s for s in missing if s in kept} | {s for s in kept if s > newest})
+
+
+class SeqWindow:
+    """Which batches of one sender (one boot) a receiver holds: the newest seq and the older
+    ones not seen (at most MAX_MISSING_BATCHES, the newest of them). Pure; not thread-safe."""
+
+    __slots__ = ("missing", "newest")
+
+    def __init__(self, first: int) -> None:
+        self.newest = first
+        self.missing: set[int] = set()
+
+    def take(self, seq: int) -> bool:
+        """Note one arrival: True if it is new (the next one, a later one or one of the
+        missing), False for a duplicate (or one older than the window remembers)."""
+        if seq > self.newest:
+            self.missing.update(range(max(self.newest + 1, seq - MAX_MISSING_BATCHES), seq))
+            self.newest = seq
+            if len(self.missing) > MAX_MISSING_BATCHES:
+                self.missing = set(sorted(self.missing)[-MAX_MISSING_BATCHES:])
+            return True
+        if seq in self.missing:
+            self.missing.discard(seq)
+            return True
+        return False
+
+    def lacking(self, since: int | None) -> tuple[int, tuple[int, ...]]:
+        """The sync reply: (newest, the missing seqs from `since` on, oldest first)."""
+        if since is None:
+            return self.newest, ()
+        return self.newest, tuple(sorted(s for s in self.missing if s >= since))

@@ -22,6 +22,7 @@ files and the site's figures are computed from them at the end.
 from __future__ import annotations
 
 import argparse
+import collections
 import contextlib
 import logging
 import queue
@@ -39,7 +40,18 @@ import zenoh
 
 from common.config import Config, config_to_dict
 from common.errors import ProtocolError, TransportError
-from common.protocol import Grant, Inbox, Keys, Start, Telemetry, decode, encode
+from common.protocol import (
+    Grant,
+    Inbox,
+    Keys,
+    Start,
+    Telemetry,
+    decode,
+    decode_sync_reply,
+    encode,
+    encode_sync_query,
+    lacking_batches,
+)
 from common.quantiles import Quantiles
 from common.traces import TraceBuffer
 from common.trajectory import Trajectory
@@ -77,6 +89,12 @@ MAX_TELEMETRY_BACKLOG = 3000
 BACKLOG_BATCHES_PER_PASS = 4
 # before leaving, how long a site waits for the viewer bridge to hold its last batch [s]
 SYNC_TIMEOUT_S = 5.0
+# the batches last sent, kept to send again at the sync if the bridge lacks them: telemetry
+# goes with DROP congestion control, and a bridge short of CPU loses the big final batch
+# (the wind-down's 200 rows) at the router [batches]
+RESEND_BATCHES = 64
+# at the sync, a batch the bridge still lacks this long after its put is put again [s]
+RESEND_AFTER_S = 0.25
 # the GIL is handed between threads at least this often [s] (CPython's default is 5 ms, a
 # whole control tick longer than the chores need)
 SWITCH_INTERVAL_S = 0.0002
@@ -416,7 +434,7 @@ class Site:
             self.chores.run_pass(flush=True, final=True)
             self.publish_status(status_pub, done=True, completed=completed)
             if telemetry_pub is not None and opts.expect_viewer:
-                self.chores.sync(session)
+                self.chores.synced = self.chores.sync(session)
             member.leave()
         wall_s = time.perf_counter() - wall_start
         report = self._write_outputs(completed, wall_s, error)
@@ -558,6 +576,7 @@ class Site:
             "sent": core.sent,
             "inbox": {**inbox.counters(), "latency_ms": latency.summary(1e6)},
             "auth": self._auth.report(),
+            "telemetry": self.chores.report() if self.chores is not None else None,
             "timing": timing,
             "config": config_to_dict(self.cfg),
             **core.report(),
@@ -678,7 +697,11 @@ class _Chores:
         self._next_status = site.opts.status_every
         self._seq = 0
         self._events_cursor = 0
-        self._backlog: list[bytes] = []
+        # (seq, payload) of the batches not sent yet (no viewer yet) and of the last ones sent
+        self._backlog: list[tuple[int, bytes]] = []
+        self._sent: collections.deque[tuple[int, bytes]] = collections.deque(maxlen=RESEND_BATCHES)
+        self.resent = 0  # batches put again at the sync
+        self.synced: bool | None = None  # whether the bridge confirmed the last batch
         self._columns = tuple(self.core.trace.columns)
         self._wall_offset_ns = time.time_ns() - time.monotonic_ns()
 
@@ -750,10 +773,17 @@ class _Chores:
         self._pending, self._pending_timing, self._pending_latency = [], [], []
         self._rows_flushed = self._rows_done
 
+    def report(self) -> dict[str, Any] | None:
+        """The telemetry part of the site report (None: no viewer telemetry)."""
+        if self.telemetry_pub is None:
+            return None
+        return {"batches": self._seq, "resent": self.resent, "synced": self.synced}
+
     def sync(self, session: zenoh.Session, timeout_s: float = SYNC_TIMEOUT_S) -> bool:
         """Before leaving: until the viewer bridge holds this site's last batch (a put still
         queued when the session closes is lost), at most timeout_s; a bridge that only now
-        listens first gets the batches held for it."""
+        listens first gets the batches held for it. A kept batch the bridge still lacks
+        RESEND_AFTER_S after its put (dropped on the way) is put again."""
         last = self._seq - 1
         deadline = time.monotonic() + timeout_s
         pub = self.telemetry_pub
@@ -763,14 +793,30 @@ class _Chores:
                 self._flush_backlog()
             else:
                 time.sleep(0.01)  # a poll of the match, bounded by the deadline
-        ask = msgpack.packb([self.site.role, self.core.boot_ns])
+        kept = dict(self._sent)
+        put_at = dict.fromkeys(kept, time.monotonic())
+        since = min(kept, default=last + 1)
+        ask = encode_sync_query(self.site.role, self.core.boot_ns, since)
         key = self.site.keys.telemetry_sync
         while time.monotonic() < deadline:
             for reply in session.get(
                 key, payload=ask, timeout=max(0.05, deadline - time.monotonic())
             ):
-                if reply.ok is not None and msgpack.unpackb(reply.ok.payload.to_bytes()) >= last:
+                if reply.ok is None:
+                    continue
+                try:
+                    newest, missing = decode_sync_reply(reply.ok.payload.to_bytes())
+                except ProtocolError:
+                    continue
+                lacking = lacking_batches(kept, newest, missing)
+                if not lacking:
                     return True
+                now = time.monotonic()
+                for seq in lacking:
+                    if now - put_at[seq] >= RESEND_AFTER_S:
+                        pub.put(kept[seq])
+                        put_at[seq] = now
+                        self.resent += 1
             time.sleep(0.01)
         log.warning(
             "%s: the viewer bridge did not confirm the last telemetry batch", self.site.role
@@ -791,8 +837,8 @@ class _Chores:
             self.site.role, self.core.boot_ns, self._seq, first, self._columns,
             data.astype("<f8").tobytes(), wall, tuple(events) or None, None, final or None,
         )  # fmt: skip
+        self._backlog.append((self._seq, encode(batch)))
         self._seq += 1
-        self._backlog.append(encode(batch))
         pub = self.telemetry_pub
         assert pub is not None
         if not pub.matching_status.matching:
@@ -807,8 +853,9 @@ class _Chores:
         pub = self.telemetry_pub
         assert pub is not None
         n = len(self._backlog) if limit is None else min(limit, len(self._backlog))
-        for payload in self._backlog[:n]:
+        for seq, payload in self._backlog[:n]:
             pub.put(payload)
+            self._sent.append((seq, payload))
         del self._backlog[:n]
 
 

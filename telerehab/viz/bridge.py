@@ -25,7 +25,15 @@ import zenoh
 
 from common.config import Config
 from common.errors import ProtocolError
-from common.protocol import DIRECTIONS, Keys, Telemetry, decode
+from common.protocol import (
+    DIRECTIONS,
+    Keys,
+    SeqWindow,
+    Telemetry,
+    decode,
+    decode_sync_query,
+    encode_sync_reply,
+)
 from common.trajectory import patient_rest_point
 from telerehab_runtime.files import load_trajectory
 from telerehab_runtime.lockstep import StopFlag
@@ -81,16 +89,16 @@ class Bridge:
         self._last_row_t: dict[str, float] = {}
         self._last_safety: float | None = None
         self._queue: queue.SimpleQueue[Telemetry] = queue.SimpleQueue()
-        # the newest batch seq held (queued or logged) per (sender, boot), for telemetry_sync
-        self._held: dict[tuple[str, int], int] = {}
+        # which batches are held (queued or logged) per (sender, boot): duplicates are
+        # dropped, and telemetry_sync tells a leaving site what to send again
+        self._held: dict[tuple[str, int], SeqWindow] = {}
         self._seq_lock = threading.Lock()
         self.batches: Counter[str] = Counter()
         self.rows: Counter[str] = Counter()
         self.rejected: Counter[str] = Counter()
         self.finals: set[str] = set()
         self._settings: dict[str, str] = {}
-        self._next_seq: dict[tuple[str, int], int] = {}
-        self.gaps: Counter[str] = Counter()
+        self.duplicates: Counter[str] = Counter()
         # rows waiting to be logged, per sender: (columns, rows, wall_ns or None) blocks
         self._pending: dict[str, list[tuple[tuple[str, ...], np.ndarray, np.ndarray | None]]] = {}
         # when each sender's rows were last logged [s, monotonic]
@@ -138,19 +146,28 @@ class Bridge:
             return
         with self._seq_lock:
             key = (batch.role, batch.boot)
-            self._held[key] = max(self._held.get(key, -1), batch.seq)
+            window = self._held.get(key)
+            if window is None:
+                self._held[key] = SeqWindow(batch.seq)
+            elif not window.take(batch.seq):
+                self.duplicates[batch.role] += 1  # sent again at the sync, yet not lost
+                return
         self._queue.put(batch)
         self.max_queue = max(self.max_queue, self._queue.qsize())
 
     def _on_sync(self, query: zenoh.Query) -> None:
-        """A sender asks which of its batches the bridge holds: the newest seq (or -1)."""
+        """A sender asks which of its batches the bridge holds: the newest seq (-1: none)
+        and the older ones, from `since` on, that it lacks."""
+        payload = query.payload.to_bytes() if query.payload is not None else b""
         try:
-            role, boot = msgpack.unpackb(query.payload.to_bytes()) if query.payload else ("", 0)
-            with self._seq_lock:
-                seq = self._held.get((str(role), int(boot)), -1)
-            query.reply(query.key_expr, msgpack.packb(seq))
-        except (ValueError, TypeError, msgpack.UnpackException):
-            query.reply_err(msgpack.packb("expected [role, boot]"))
+            role, boot, since = decode_sync_query(payload)
+        except ProtocolError as exc:
+            query.reply_err(msgpack.packb(exc.detail))
+            return
+        with self._seq_lock:
+            window = self._held.get((role, boot))
+            newest, missing = window.lacking(since) if window is not None else (-1, ())
+        query.reply(query.key_expr, encode_sync_reply(newest, missing))
 
     def run(self) -> dict[str, Any]:
         """Log what arrives until stopped (or until every sender has left); a summary."""
@@ -186,11 +203,24 @@ class Bridge:
             "batches": dict(self.batches),
             "rows": dict(self.rows),
             "rejected": dict(self.rejected),
-            "gaps": dict(self.gaps),
+            # batches lost on the way (DROP congestion control) and never sent again
+            "gaps": self.gaps(),
+            "duplicates": dict(self.duplicates),
             "max_queue": self.max_queue,
+            # rows left out of the live E(t): their other site's batch never came
+            "energy_unpaired": self._energy.unpaired if self._energy is not None else 0,
         }
         print(f"telerehab-viz: {summary}", flush=True)
         return summary
+
+    def gaps(self) -> dict[str, int]:
+        """Per sender: the batches it sent that the bridge does not hold (lost on the way)."""
+        gaps: Counter[str] = Counter()
+        with self._seq_lock:
+            for (role, _), window in self._held.items():
+                if window.missing:
+                    gaps[role] += len(window.missing)
+        return dict(gaps)
 
     def _finish(self, seen: set[str]) -> None:
         """Stopping: wait (bounded) for the final batch of every sender seen."""
@@ -216,10 +246,6 @@ class Bridge:
     def _handle(self, batch: Telemetry) -> None:
         role = batch.role
         self.batches[role] += 1
-        expected = self._next_seq.get((role, batch.boot))
-        if expected is not None and batch.seq != expected:
-            self.gaps[role] += 1  # a batch lost on the way (DROP congestion control)
-        self._next_seq[(role, batch.boot)] = batch.seq + 1
         data = np.frombuffer(batch.rows, dtype="<f8").reshape(-1, len(batch.columns))
         self.rows[role] += len(data)
         if role == "netem":

@@ -454,12 +454,15 @@ def channel_energy_columns(
 
 class ChannelEnergyMeter:
     """E(t) batch by batch, for a process that sees both sites' rows as they come (a bridge):
-    `update(master_cols, slave_cols)` pairs the rows tick by tick (either side may be ahead)
-    and returns the `log_rows("link", …)` columns of the ticks paired so far."""
+    `update(master_cols, slave_cols)` pairs the rows on their tick (`t_s`; either side may be
+    ahead) and returns the `log_rows("link", …)` columns of the ticks paired so far. A row
+    whose partner was lost on the way (the other side has gone past its tick) is dropped
+    (counted in `unpaired`): E(t) then lacks those ticks' power but stays in step."""
 
     def __init__(self, dt: float) -> None:
         self.dt = dt
         self.energy_J = 0.0
+        self.unpaired = 0
         self._m: dict[str, Array] = {}
         self._s: dict[str, Array] = {}
 
@@ -492,15 +495,27 @@ class ChannelEnergyMeter:
 
         self._m = self._append(self._m, master, self._M, "master")
         self._s = self._append(self._s, slave, self._S, "slave")
-        n = min(len(self._m.get("t_s", ())), len(self._s.get("t_s", ())))
-        if n == 0:
-            return {"t_s": np.zeros(0), "channel_energy_J": np.zeros(0)}
-        m = {k: v[:n] for k, v in self._m.items()}
-        s = {k: v[:n] for k, v in self._s.items()}
+        nothing = {"t_s": np.zeros(0), "channel_energy_J": np.zeros(0)}
+        if not len(self._m.get("t_s", ())) or not len(self._s.get("t_s", ())):
+            return nothing
+        km = np.rint(self._m["t_s"] / self.dt).astype(np.int64)
+        ks = np.rint(self._s["t_s"] / self.dt).astype(np.int64)
+        _, im, is_ = np.intersect1d(km, ks, assume_unique=True, return_indices=True)
+        m = {k: v[im] for k, v in self._m.items()}
+        s = {k: v[is_] for k, v in self._s.items()}
+        # kept for later: what is not paired yet and past the other side's newest tick
+        keep_m = np.ones(len(km), dtype=bool)
+        keep_m[im] = False
+        keep_s = np.ones(len(ks), dtype=bool)
+        keep_s[is_] = False
+        lost_m, lost_s = keep_m & (km < ks.max()), keep_s & (ks < km.max())
+        self.unpaired += int(lost_m.sum() + lost_s.sum())
+        self._m = {k: v[keep_m & ~lost_m] for k, v in self._m.items()}
+        self._s = {k: v[keep_s & ~lost_s] for k, v in self._s.items()}
+        if not len(im):
+            return nothing
         energy = self.energy_J + channel_energy(m, s, self.dt)
         self.energy_J = float(energy[-1])
-        self._m = {k: v[n:] for k, v in self._m.items()}
-        self._s = {k: v[n:] for k, v in self._s.items()}
         return {"t_s": m["t_s"], "channel_energy_J": energy}
 
 

@@ -92,5 +92,6 @@ def test_sigterm_ends_the_run_cleanly_with_every_output_readable(tmp_path: Path)
     assert SAFETY_STATES[int(merged.column("slave.safety").to_numpy()[-1])] == "STOPPED"
     c = counts(out / "run.rrd")
     for role in ("master", "slave"):
-        ticks = json.loads((out / role / f"{role}.json").read_text())["ticks"]
-        assert c[f"{role}/position/{'joint1' if role == 'master' else 'x'}"] == ticks
+        report = json.loads((out / role / f"{role}.json").read_text())
+        assert report["telemetry"]["synced"], report["telemetry"]  # the bridge holds it all
+        assert c[f"{role}/position/{'joint1' if role == 'master' else 'x'}"] == report["ticks"]

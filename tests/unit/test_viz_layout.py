@@ -492,6 +492,38 @@ def test_channel_energy_meter_pairs_batches_of_either_side() -> None:
     np.testing.assert_allclose(np.concatenate(got), whole, rtol=1e-9, atol=1e-12)
 
 
+def test_channel_energy_meter_stays_in_step_when_a_batch_is_lost() -> None:
+    rng = np.random.default_rng(4)
+    n = 300
+    m = {c: rng.normal(size=n) for c in ("fr_x_N", "fr_y_N", "dx_mps", "dy_mps")}
+    s = {c: rng.normal(size=n) for c in ("fe_x_N", "fe_y_N", "dxcmd_x_mps", "dxcmd_y_mps")}
+    m["t_s"] = s["t_s"] = np.arange(n) * 1e-3
+    meter = ChannelEnergyMeter(1e-3)
+    lost_m, lost_s = range(100, 110), range(200, 210)  # one batch of each side never comes
+    got = []
+    for a in range(0, n, 10):
+        rows = slice(a, a + 10)
+        out = meter.update(
+            None if a in lost_m else {k: v[rows] for k, v in m.items()},
+            None if a in lost_s else {k: v[rows] for k, v in s.items()},
+        )
+        got.append(out)
+    t = np.concatenate([o["t_s"] for o in got])
+    keep = np.ones(n, dtype=bool)
+    keep[100:110] = keep[200:210] = False
+    np.testing.assert_array_equal(t, m["t_s"][keep])  # each tick once, in order
+    want = channel_energy({k: v[keep] for k, v in m.items()}, {k: v[keep] for k, v in s.items()},
+                          1e-3)  # fmt: skip
+    np.testing.assert_allclose(np.concatenate([o["channel_energy_J"] for o in got]), want)
+    assert meter.unpaired == 20
+    # a side that runs ahead is held until the other side comes
+    ahead = ChannelEnergyMeter(1e-3)
+    assert not len(ahead.update({k: v[:50] for k, v in m.items()}, None)["t_s"])
+    assert len(ahead.update(None, {k: v[:20] for k, v in s.items()})["t_s"]) == 20
+    assert len(ahead.update(None, {k: v[20:60] for k, v in s.items()})["t_s"]) == 30
+    assert ahead.unpaired == 0
+
+
 def test_latency_range_is_a_round_number_above_the_delay() -> None:
     assert latency_range_for(0.0) == 10.0
     assert latency_range_for(30.0) == 50.0
