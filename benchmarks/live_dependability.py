@@ -468,11 +468,22 @@ def one_run(case: str, out: Path, duration: float, watch: RssWatch) -> dict[str,
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--runs", type=int, default=10)
-    p.add_argument("--duration", type=float, default=10.0)
-    p.add_argument("--cases", default="run,by-hand,run+hog,by-hand+hog")
-    p.add_argument("--long-minutes", type=float, default=0.0, help="one long run for RSS")
-    p.add_argument("--json", metavar="FILE")
+    p.add_argument("--runs", type=int, default=10, help="runs per case (default 10)")
+    p.add_argument("--duration", type=float, default=10.0, help="seconds of each run (default 10)")
+    p.add_argument(
+        "--cases",
+        default="run,by-hand,run+hog,by-hand+hog",
+        help="comma-separated cases to run, of run, by-hand, run+hog, by-hand+hog "
+        "(default all; '' for none)",
+    )
+    p.add_argument(
+        "--long-minutes",
+        type=float,
+        default=0.0,
+        metavar="M",
+        help="add one run of M minutes that samples every process's RSS (default 0: none)",
+    )
+    p.add_argument("--json", metavar="FILE", help="also write every figure to FILE as JSON")
     p.add_argument("--no-compile", action="store_true", help="leave the bytecode cache as it is")
     args = p.parse_args(argv)
     print(f"machine: {machine_note()}", flush=True)
