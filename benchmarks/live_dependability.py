@@ -415,7 +415,8 @@ def summarise(
         "H_hat_inproc_rel_err": max(abs(h - 2.0) / 2.0 for h in h_ref),
         "rss_mb": runs[-1]["rss_mb"],
         "baseline": base,
-        "jitter_ratio_to_baseline": statistics.median(jitter) / max(base["jitter_p99_us"], 1e-9),
+        # against at least 1 µs: a quiet bare loop spins to its deadline, with a p99 near 0
+        "jitter_ratio_to_baseline": statistics.median(jitter) / max(base["jitter_p99_us"], 1.0),
     }
     m, o, pr = out["miss_rate_pct"], out["own_miss_rate_pct"], out["probe_miss_rate_pct"]
     print(
@@ -427,8 +428,9 @@ def summarise(
         f"median {pr['median']:.3f} worst {pr['worst']:.3f} (bare loop alone "
         f"{100 * base['miss_rate']:.3f})\n"
         f"             jitter p99 µs median {out['jitter_p99_us']['median']:.0f} worst "
-        f"{out['jitter_p99_us']['worst']:.0f} (bare loop {base['jitter_p99_us']:.0f}, ratio "
-        f"{out['jitter_ratio_to_baseline']:.1f})  work p50 {out['work_p50_us_worst']:.0f} p99 "
+        f"{out['jitter_p99_us']['worst']:.0f} (bare loop {base['jitter_p99_us']:.1f}, ratio "
+        f"{out['jitter_ratio_to_baseline']:.1f} to max(bare loop, 1 µs))  work p50 "
+        f"{out['work_p50_us_worst']:.0f} p99 "
         f"median {out['work_p99_us']['median']:.0f} worst {out['work_p99_us']['worst']:.0f} µs  "
         f"tick 0 after the start s median {out['tick0_after_start_s']['median']:.2f} worst "
         f"{out['tick0_after_start_s']['worst']:.2f}\n"

@@ -93,7 +93,8 @@ SYNC_TIMEOUT_S = 5.0
 # goes with DROP congestion control, and a bridge short of CPU loses the big final batch
 # (the wind-down's 200 rows) at the router [batches]
 RESEND_BATCHES = 64
-# at the sync, a batch the bridge still lacks this long after its put is put again [s]
+# at the sync, a batch the bridge still lacks this long after its put is put again, then
+# after twice as long each time (a bridge that is merely slow is not flooded) [s]
 RESEND_AFTER_S = 0.25
 # the GIL is handed between threads at least this often [s] (CPython's default is 5 ms, a
 # whole control tick longer than the chores need)
@@ -783,7 +784,8 @@ class _Chores:
         """Before leaving: until the viewer bridge holds this site's last batch (a put still
         queued when the session closes is lost), at most timeout_s; a bridge that only now
         listens first gets the batches held for it. A kept batch the bridge still lacks
-        RESEND_AFTER_S after its put (dropped on the way) is put again."""
+        RESEND_AFTER_S after its put (dropped on the way) is put again, with the wait doubled
+        each time."""
         last = self._seq - 1
         deadline = time.monotonic() + timeout_s
         pub = self.telemetry_pub
@@ -794,7 +796,9 @@ class _Chores:
             else:
                 time.sleep(0.01)  # a poll of the match, bounded by the deadline
         kept = dict(self._sent)
-        put_at = dict.fromkeys(kept, time.monotonic())
+        # when each kept batch may be put again
+        due = dict.fromkeys(kept, time.monotonic() + RESEND_AFTER_S)
+        wait = dict.fromkeys(kept, RESEND_AFTER_S)
         since = min(kept, default=last + 1)
         ask = encode_sync_query(self.site.role, self.core.boot_ns, since)
         key = self.site.keys.telemetry_sync
@@ -813,9 +817,10 @@ class _Chores:
                     return True
                 now = time.monotonic()
                 for seq in lacking:
-                    if now - put_at[seq] >= RESEND_AFTER_S:
+                    if now >= due[seq]:
                         pub.put(kept[seq])
-                        put_at[seq] = now
+                        wait[seq] *= 2
+                        due[seq] = now + wait[seq]
                         self.resent += 1
             time.sleep(0.01)
         log.warning(

@@ -125,9 +125,10 @@ def test_a_batch_that_never_arrives_ends_the_sync_unconfirmed(
     bridge = LossyBridge(bridge_side, drop=10**6)
     chores = chores_on(site_side)
     send(chores, 3)
-    assert not chores.sync(site_side, timeout_s=1.0)
-    # put again every RESEND_AFTER_S (here 0.2 s), not in a busy loop
-    assert 2 <= chores.resent <= 6
+    assert not chores.sync(site_side, timeout_s=2.0)
+    # put again after 0.2, 0.4 and 0.8 s more (at 0.2, 0.6 and 1.4 s; the next at 3.0 s):
+    # not in a busy loop, and not every 0.2 s (10 puts by 2 s)
+    assert chores.resent == 3
     assert bridge.seqs() == [0, 1]
     assert bridge.bridge.gaps() == {}  # the newest it holds is 1: nothing missing below it
 
