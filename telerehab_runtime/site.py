@@ -435,7 +435,7 @@ class Site:
             self.chores.run_pass(flush=True, final=True)
             self.publish_status(status_pub, done=True, completed=completed)
             if telemetry_pub is not None and opts.expect_viewer:
-                self.chores.synced = self.chores.sync(session)
+                self.chores.sync(session)
             member.leave()
         wall_s = time.perf_counter() - wall_start
         report = self._write_outputs(completed, wall_s, error)
@@ -785,7 +785,11 @@ class _Chores:
         queued when the session closes is lost), at most timeout_s; a bridge that only now
         listens first gets the batches held for it. A kept batch the bridge still lacks
         RESEND_AFTER_S after its put (dropped on the way) is put again, with the wait doubled
-        each time."""
+        each time. The outcome is kept in `synced` for the site report."""
+        self.synced = self._sync(session, timeout_s)
+        return self.synced
+
+    def _sync(self, session: zenoh.Session, timeout_s: float) -> bool:
         last = self._seq - 1
         deadline = time.monotonic() + timeout_s
         pub = self.telemetry_pub

@@ -114,7 +114,7 @@ def test_the_final_batch_lost_on_the_way_is_put_again(link: Any) -> None:
     assert (bridge.lost, chores.resent) == (1, 1)
     assert bridge.seqs() == [0, 1, 2, 3, 4, 5]
     assert bridge.bridge.gaps() == {} and not bridge.bridge.duplicates
-    assert chores.report() == {"batches": 6, "resent": 1, "synced": None}
+    assert chores.report() == {"batches": 6, "resent": 1, "synced": True}
 
 
 def test_a_batch_that_never_arrives_ends_the_sync_unconfirmed(
