@@ -404,8 +404,22 @@ def machine_note() -> str:
     load = " ".join(f"{x:.2f}" for x in os.getloadavg())
     return (
         f"{os.cpu_count()} CPUs ({model}), load average {load}, Python "
-        f"{sys.version.split()[0]}, {time.strftime('%Y-%m-%d %H:%M')}; {code_note()}"
+        f"{sys.version.split()[0]}, {time.strftime('%Y-%m-%d %H:%M')}; {code_note()}; "
+        f"CPU speed: {python_loop_ms():.0f} ms per 10^6 iterations of a Python loop, best of 5"
     )
+
+
+def python_loop_ms() -> float:
+    """How fast this machine runs plain CPython now: a 10^6-iteration loop, best of 5 [ms].
+    Shared VMs of the same kind differ by 3x and more; the figure tells runs apart."""
+    best = float("inf")
+    for _ in range(5):
+        t = time.perf_counter()
+        s = 0
+        for i in range(1_000_000):
+            s += i
+        best = min(best, time.perf_counter() - t)
+    return 1e3 * best
 
 
 def _proc_table() -> dict[int, tuple[int, int, int, int, str]]:

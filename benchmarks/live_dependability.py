@@ -112,13 +112,24 @@ class RssWatch:
     def start_end(self) -> dict[str, tuple[float, float]]:
         return {r: (s[0][1], s[-1][1]) for r, s in self.samples.items() if s}
 
-    def growth_after(self, t_s: float) -> dict[str, float]:
-        """RSS growth of each process after t_s [MB]: last sample minus the first after t_s."""
+    def growth_after(self, t_s: float, until_s: float = float("inf")) -> dict[str, float]:
+        """RSS growth of each process after t_s [MB]: the last sample up to until_s minus the
+        first after t_s."""
         out = {}
         for role, s in self.samples.items():
-            later = [mb for t, mb in s if t >= t_s]
+            later = [mb for t, mb in s if t_s <= t <= until_s]
             if len(later) >= 2:
                 out[role] = later[-1] - later[0]
+        return out
+
+    def peak_after(self, t_s: float) -> dict[str, float]:
+        """The highest RSS of each process after t_s [MB] minus its last sample before."""
+        out = {}
+        for role, s in self.samples.items():
+            before = [mb for t, mb in s if t < t_s]
+            after = [mb for t, mb in s if t >= t_s]
+            if before and after:
+                out[role] = max(after) - before[-1]
         return out
 
 
@@ -488,8 +499,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", metavar="FILE", help="also write every figure to FILE as JSON")
     p.add_argument("--no-compile", action="store_true", help="leave the bytecode cache as it is")
     args = p.parse_args(argv)
-    print(f"machine: {machine_note()}", flush=True)
-    results: dict[str, Any] = {"machine": machine_note(), "bytecode": bytecode(not args.no_compile)}
+    machine = machine_note()
+    print(f"machine: {machine}", flush=True)
+    results: dict[str, Any] = {"machine": machine, "bytecode": bytecode(not args.no_compile)}
     print(f"bytecode: {results['bytecode']}", flush=True)
     work = Path(tempfile.mkdtemp(prefix="live-dep-"))
     cases = [c.strip() for c in args.cases.split(",") if c.strip()]
@@ -514,11 +526,22 @@ def main(argv: list[str] | None = None) -> int:
         out = work / "long"
         watch = RssWatch(period_s=5.0)
         r = one_run("run", out, args.long_minutes * 60, watch)
-        growth = watch.growth_after(10.0)
-        results["long"] = {**r, "rss_growth_after_10s_mb": growth, "rss_samples": watch.samples}
+        # while it ticks (the watch's clock starts with the command), then the exit on its own:
+        # the copy of the streamed trace into Parquet takes its row groups' memory for a moment
+        end_s = r["tick0_after_start_s"] + args.long_minutes * 60
+        growth = watch.growth_after(10.0, end_s)
+        at_exit = watch.peak_after(end_s)
+        results["long"] = {
+            **r,
+            "rss_growth_after_10s_mb": growth,
+            "rss_exit_peak_mb": at_exit,
+            "rss_samples": watch.samples,
+        }
         print(
-            f"long run {args.long_minutes:g} min: RSS growth after the first 10 s [MB]: "
+            f"long run {args.long_minutes:g} min: RSS growth from 10 s to the last tick [MB]: "
             + ", ".join(f"{k} {v:+.1f}" for k, v in sorted(growth.items()))
+            + "; at the exit, above that: "
+            + ", ".join(f"{k} {v:+.1f}" for k, v in sorted(at_exit.items()))
             + f"; unplanned HOLDs {r['unplanned_holds']}, RUN {100 * r['share']['RUN']:.2f} %, "
             + "misses "
             + ", ".join(

@@ -511,19 +511,26 @@ def test_fuzz_the_control_plane_of_a_parked_slave(procs: Processes, tmp_path: Pa
         wrong = Signer(bytes(32), "fz", bytes(32))
         sent: Counter[str] = Counter()
 
-        @settings(
-            max_examples=10_000,
-            deadline=None,
-            suppress_health_check=list(HealthCheck),
-            database=None,
-        )
-        @given(
+        message = st.tuples(
             st.sampled_from(list(pubs)),
             control_payloads,
             st.sampled_from(SIGNINGS),
             st.binary(max_size=100),
             st.integers(0, 2**16),
         )
+
+        # 40 messages to an example: hypothesis costs ~5 ms per example on a slow VM
+        @settings(
+            max_examples=10_000 // 40,
+            deadline=None,
+            suppress_health_check=list(HealthCheck),
+            database=None,
+        )
+        @given(st.lists(message, min_size=40, max_size=40))
+        def send_all(batch: list[tuple[str, bytes, str, bytes, int]]) -> None:
+            for m in batch:
+                send(*m)
+
         def send(channel: str, payload: bytes, signing: str, noise: bytes, n: int) -> None:
             ke = key_exprs[channel]
             att: bytes | None = {
@@ -545,7 +552,7 @@ def test_fuzz_the_control_plane_of_a_parked_slave(procs: Processes, tmp_path: Pa
                 pubs[channel].put(payload)
             sent[channel] += 1
 
-        send()
+        send_all()
         fake.grant(0)  # after every fuzz message on the same session: processed in order
         deadline = time.monotonic() + 30
         while max(fake.slave_states) < 1:

@@ -40,6 +40,8 @@ DURATION = "6"
 WATCHDOG_TICKS = round(SafetyConfig().watchdog_s / 1e-3)
 # after a hold the link caused, RUN again within this long of the link being fresh [ticks]
 RESUME_WITHIN = 300
+# after SIGCONT of a frozen relay or master, its samples fresh again within this long [ticks]
+LINK_BACK_WITHIN = 100
 # a fault injected once a site reported tick k: its last fresh sample is after k - this
 FAULT_MARGIN = 100
 # ticks after the reported tick within which a fault sent then has surely happened
@@ -292,7 +294,9 @@ def test_frozen_past_the_watchdog_holds_then_resumes_within_300_ms(
     assert hold - fresh == WATCHDOG_TICKS + 1
     back, resumed = resume_after(s, hold)
     assert resumed - back <= RESUME_WITHIN, f"RUN {resumed - back} ms after the link was back"
-    assert resumed - cont_tick <= RESUME_WITHIN + 20, f"RUN {resumed - cont_tick:.0f} ms after"
+    # and the link itself fresh again soon after SIGCONT: the relay (or the master) first
+    # works off what queued up in its sockets during the freeze, 20-60 ms on a slow VM
+    assert back - cont_tick <= LINK_BACK_WITHIN, f"link fresh {back - cont_tick:.0f} ms after"
 
 
 def test_relay_frozen_for_2_s_then_a_burst(procs: Processes, tmp_path: Path, watch_factory) -> None:

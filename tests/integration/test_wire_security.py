@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 import zenoh
 from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from common.protocol import Keys, MasterState, Start, encode
 from telerehab_runtime.auth import Signer, generate_key, read_key_file, write_key_file
@@ -108,26 +109,38 @@ def valid_payload(seq: int) -> bytes:
     )
 
 
+def fuzz_payloads(n: int = 10_000, per_example: int = 40) -> list[bytes]:
+    """n payloads drawn from `payloads`, per_example at a time: hypothesis costs ~5 ms per
+    example on a slow VM (10 000 single draws took 57 s there, 40 at a time 13 s) and a
+    list of them mixes the rejection reasons as widely."""
+    drawn: list[bytes] = []
+
+    @settings(
+        max_examples=n // per_example,
+        deadline=None,
+        suppress_health_check=list(HealthCheck),
+        database=None,
+    )
+    @given(st.lists(payloads, min_size=per_example, max_size=per_example))
+    def draw(batch: list[bytes]) -> None:
+        drawn.extend(batch)
+
+    draw()
+    return drawn
+
+
 def test_fuzz_a_running_slave(procs: Processes, tmp_path: Path) -> None:
     """10 000 random and mutated payloads at a running slave: it survives, counts every one
-    (accepted or rejected by reason), and its arm stays finite."""
+    (accepted or rejected by reason), and its arm stays finite. They are drawn before the
+    slave starts, so that its run outlasts the sending on any machine."""
+    fuzz = fuzz_payloads()
     slave = start_slave(procs, tmp_path, "fuzz", f"tcp/127.0.0.1:{free_port()}")
     endpoint = slave.args[slave.args.index("-l") + 1]
     fake = FakeMaster(endpoint, "fuzz")
     try:
         fake.start()
-
-        @settings(
-            max_examples=10_000,
-            deadline=None,
-            suppress_health_check=list(HealthCheck),
-            database=None,
-        )
-        @given(payloads)
-        def send(payload: bytes) -> None:
+        for payload in fuzz:
             fake.put(payload)
-
-        send()
         fake.wait_counted()
         site = stop_slave(slave, tmp_path)
     finally:

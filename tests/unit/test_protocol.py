@@ -8,6 +8,7 @@ import math
 import msgpack
 import pytest
 from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from common.errors import ProtocolError
 from common.protocol import (
@@ -116,22 +117,32 @@ FUZZ_INBOX = Inbox(MasterState)
 FUZZ_SENT = [0]
 
 
+# 10 000 payloads, 40 to an example: hypothesis costs ~5 ms per example on a slow VM
+# (10 000 single draws: 71 s there)
+FUZZ_PER_EXAMPLE = 40
+
+
 @pytest.mark.slow
-@settings(max_examples=10_000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(payloads)
-def test_fuzz_decoder_and_inbox(payload: bytes) -> None:
+@settings(
+    max_examples=10_000 // FUZZ_PER_EXAMPLE,
+    deadline=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
+@given(st.lists(payloads, min_size=FUZZ_PER_EXAMPLE, max_size=FUZZ_PER_EXAMPLE))
+def test_fuzz_decoder_and_inbox(batch: list[bytes]) -> None:
     """Any payload: the decoder returns a valid record or raises ProtocolError (never
     anything else), and the inbox counts it exactly once."""
-    try:
-        msg = decode(payload, MasterState)
-    except ProtocolError as exc:
-        assert exc.reason
-    else:
-        pairs = [p for p in msg[4:] if isinstance(p, tuple)]
-        assert all(math.isfinite(v) for pair in pairs for v in pair)
-    before = FUZZ_INBOX.arrived
-    FUZZ_INBOX.offer(payload, 10**18)
-    FUZZ_SENT[0] += 1
-    c = FUZZ_INBOX.counters()
-    assert c["arrived"] == before + 1
-    assert c["accepted"] + sum(c["rejected"].values()) == c["arrived"] == FUZZ_SENT[0]
+    for payload in batch:
+        try:
+            msg = decode(payload, MasterState)
+        except ProtocolError as exc:
+            assert exc.reason
+        else:
+            pairs = [p for p in msg[4:] if isinstance(p, tuple)]
+            assert all(math.isfinite(v) for pair in pairs for v in pair)
+        before = FUZZ_INBOX.arrived
+        FUZZ_INBOX.offer(payload, 10**18)
+        FUZZ_SENT[0] += 1
+        c = FUZZ_INBOX.counters()
+        assert c["arrived"] == before + 1
+        assert c["accepted"] + sum(c["rejected"].values()) == c["arrived"] == FUZZ_SENT[0]
