@@ -59,6 +59,11 @@ LOG_PERIOD_S = 0.1
 SAVE_LOG_ROWS = 1000
 SAVE_LOG_PERIOD_S = 1.0
 SITES = ("master", "slave")
+# the most batches waiting to be logged: ~40 s of both sites' telemetry (~9 kB a batch, ~70
+# MB). A bridge short of CPU falls behind (on a slow VM, 5 700 batches in the first 30 s of a
+# run, then it caught up); one that never catches up drops the oldest, counted, so that its
+# memory stays bounded and what it shows stays current. The sites' trace files are complete.
+MAX_QUEUE = 8192
 
 
 class Bridge:
@@ -105,6 +110,8 @@ class Bridge:
         self._last_log: dict[str, float] = {}
         # the longest the queue of batches waiting to be logged got (falling behind shows here)
         self.max_queue = 0
+        # per sender: batches dropped unlogged, the oldest first, while the queue was full
+        self.behind: Counter[str] = Counter()
 
     def _open_recording(self) -> None:
         """The Rerun side, once the bridge has joined the session: Rerun takes ~1 s of CPU to
@@ -153,7 +160,21 @@ class Bridge:
                 self.duplicates[batch.role] += 1  # sent again at the sync, yet not lost
                 return
         self._queue.put(batch)
-        self.max_queue = max(self.max_queue, self._queue.qsize())
+        size = self._queue.qsize()
+        if size > MAX_QUEUE:
+            try:
+                oldest = self._queue.get_nowait()
+            except queue.Empty:  # the logging thread took it meanwhile
+                pass
+            else:
+                if not self.behind:
+                    log.warning(
+                        "telerehab-viz: %d batches behind; dropping the oldest unlogged (the "
+                        "sites' trace files are complete)",
+                        size,
+                    )
+                self.behind[oldest.role] += 1
+        self.max_queue = max(self.max_queue, size)
 
     def _on_sync(self, query: zenoh.Query) -> None:
         """A sender asks which of its batches the bridge holds: the newest seq (-1: none)
@@ -207,6 +228,8 @@ class Bridge:
             "gaps": self.gaps(),
             "duplicates": dict(self.duplicates),
             "max_queue": self.max_queue,
+            # batches dropped unlogged because the bridge was MAX_QUEUE batches behind
+            "behind": dict(self.behind),
             # rows left out of the live E(t): their other site's batch never came
             "energy_unpaired": self._energy.unpaired if self._energy is not None else 0,
         }

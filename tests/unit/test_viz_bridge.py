@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from common.config import Config
-from common.protocol import Telemetry
+from common.protocol import Telemetry, encode
 from netem.relay import NETEM_COLUMNS
 from telerehab.viz import bridge as bridge_mod
 from telerehab.viz.bridge import Bridge
@@ -101,3 +101,37 @@ def test_the_bridge_is_made_nice_from_outside_and_a_gone_one_is_no_error() -> No
     finally:
         child.communicate(b"")
     be_nice(child.pid)  # reaped: no such process any more
+
+
+class FakeSample:
+    def __init__(self, payload: bytes) -> None:
+        self.payload = self
+        self._bytes = payload
+
+    def to_bytes(self) -> bytes:
+        return self._bytes
+
+
+def test_a_bridge_that_falls_behind_drops_the_oldest_and_counts_them(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Nobody logs while 130 batches arrive at a queue of 50: it keeps the newest 50, counts
+    the 80 dropped per sender, and what it then logs is the run's last rows in order."""
+    monkeypatch.setattr(bridge_mod, "MAX_QUEUE", 50)
+    clock = [0.0]
+    b = _bridge("spawn", monkeypatch, clock)
+    for k in range(130):
+        role = "master" if k % 2 == 0 else "slave"
+        batch = _batch(role, k // 2, 10 * (k // 2), MASTER_COLUMNS, 10)
+        b._on_sample(FakeSample(encode(batch)))  # type: ignore[arg-type]
+    assert b._queue.qsize() == 50
+    assert b.max_queue == 51
+    assert b.behind == {"master": 40, "slave": 40}
+    logged: dict[str, list[float]] = {"master": [], "slave": []}
+    b.viz.log_rows = lambda source, cols: logged[source].extend(cols["t_s"])
+    b._drain(timeout_s=0.0)
+    b._log_all()
+    assert b.rows == {"master": 250, "slave": 250}
+    for t in logged.values():  # batches 40-64 of each: ticks 400-649, in order
+        assert np.allclose(t, np.arange(400, 650) * 1e-3)
+    assert b.gaps() == {}  # they arrived: the sync does not ask for them again
