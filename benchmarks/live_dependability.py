@@ -47,7 +47,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _common import REPO, Children, free_tcp_port, machine_note
+from _common import REPO, Children, free_tcp_port, machine_note, python_loop_ms
 
 from common.protocol import SAFETY_STATES
 
@@ -437,7 +437,8 @@ def summarise(
         f"             misses % median {m['median']:.3f} worst {m['worst']:.3f}; not during a "
         f"machine stall: median {o['median']:.3f} worst {o['worst']:.3f}; the probe beside: "
         f"median {pr['median']:.3f} worst {pr['worst']:.3f} (bare loop alone "
-        f"{100 * base['miss_rate']:.3f})\n"
+        f"{100 * base['miss_rate']:.3f}; CPU speed {base['python_loop_ms']:.0f} ms per 10^6 "
+        "loop iterations)\n"
         f"             jitter p99 µs median {out['jitter_p99_us']['median']:.0f} worst "
         f"{out['jitter_p99_us']['worst']:.0f} (bare loop {base['jitter_p99_us']:.1f}, ratio "
         f"{out['jitter_ratio_to_baseline']:.1f} to max(bare loop, 1 µs))  work p50 "
@@ -510,7 +511,8 @@ def main(argv: list[str] | None = None) -> int:
         hogged = case.endswith("+hog")
         h = hog() if hogged else None
         try:
-            base = bare_pacer(3.0)
+            # this VM kind's speed changes by 2-4x over an hour: measured before each case
+            base = {**bare_pacer(3.0), "python_loop_ms": python_loop_ms()}
             runs = [
                 one_run(case, work / f"{case}-{i}", args.duration, RssWatch())
                 for i in range(args.runs)

@@ -59,11 +59,12 @@ LOG_PERIOD_S = 0.1
 SAVE_LOG_ROWS = 1000
 SAVE_LOG_PERIOD_S = 1.0
 SITES = ("master", "slave")
-# the most batches waiting to be logged: ~40 s of both sites' telemetry (~9 kB a batch, ~70
-# MB). A bridge short of CPU falls behind (on a slow VM, 5 700 batches in the first 30 s of a
-# run, then it caught up); one that never catches up drops the oldest, counted, so that its
-# memory stays bounded and what it shows stays current. The sites' trace files are complete.
-MAX_QUEUE = 8192
+# the most batches waiting to be logged: ~10 s of both sites' telemetry (~9 kB a batch, ~18
+# MB). A bridge short of CPU falls behind (on a VM running at a third of its speed: 5 700
+# batches in the first 30 s of a run, 8 000 and more in a 10-minute one, +52 to +128 MB,
+# until it caught up); past this it drops the oldest, counted, so that its memory stays
+# bounded and what it shows stays current. The sites' trace files hold every row.
+MAX_QUEUE = 2048
 
 
 class Bridge:
