@@ -504,6 +504,15 @@ def encode(msg: NamedTuple) -> bytes:
     return _packer.pack(body)
 
 
+def _unpack(payload: bytes | bytearray | memoryview) -> Any:
+    """msgpack to Python, or ProtocolError("undecodable"); arrays as tuples (a valid pair is
+    then already in its record form)."""
+    try:
+        return msgpack.unpackb(payload, raw=False, strict_map_key=True, use_list=False)
+    except (ValueError, msgpack.UnpackException, TypeError) as exc:
+        raise ProtocolError("undecodable", type(exc).__name__) from None
+
+
 def decode(payload: bytes | bytearray | memoryview, expect: type | None = None) -> Any:
     """Validate and decode one payload; raise ProtocolError naming the failed check."""
     limit = MAX_GRANT_BYTES if expect is Grant else MAX_PAYLOAD_BYTES
@@ -511,11 +520,7 @@ def decode(payload: bytes | bytearray | memoryview, expect: type | None = None) 
         limit = MAX_TELEMETRY_BYTES
     if len(payload) > limit:
         raise ProtocolError("oversized", f"{len(payload)} bytes > {limit}")
-    try:
-        # arrays as tuples: a valid pair is then already in its record form
-        body = msgpack.unpackb(payload, raw=False, strict_map_key=True, use_list=False)
-    except (ValueError, msgpack.UnpackException, TypeError) as exc:
-        raise ProtocolError("undecodable", type(exc).__name__) from None
+    body = _unpack(payload)
     if type(body) is not dict:
         raise ProtocolError("not_a_map", _type_name(body))
     version = body.get("v")
@@ -669,10 +674,7 @@ def encode_sync_query(role: str, boot: int, since: int) -> bytes:
 
 def decode_sync_query(payload: bytes) -> tuple[str, int, int | None]:
     """(role, boot, since) of a sync query; `since` is None in the two-element form."""
-    try:
-        body = msgpack.unpackb(payload, use_list=False)
-    except (ValueError, msgpack.UnpackException, TypeError) as exc:
-        raise ProtocolError("undecodable", type(exc).__name__) from None
+    body = _unpack(payload)
     if type(body) is not tuple or len(body) not in (2, 3):
         raise ProtocolError("wrong_type", "expected [role, boot] or [role, boot, since]")
     role, boot, *rest = body
@@ -689,10 +691,7 @@ def encode_sync_reply(newest: int, missing: tuple[int, ...] | list[int]) -> byte
 
 def decode_sync_reply(payload: bytes) -> tuple[int, tuple[int, ...]]:
     """(newest, missing) of a sync reply; a bare int (an older bridge) has none missing."""
-    try:
-        body = msgpack.unpackb(payload, use_list=False)
-    except (ValueError, msgpack.UnpackException, TypeError) as exc:
-        raise ProtocolError("undecodable", type(exc).__name__) from None
+    body = _unpack(payload)
     if type(body) is int:
         return body, ()
     if (

@@ -790,7 +790,6 @@ class _Chores:
         return self.synced
 
     def _sync(self, session: zenoh.Session, timeout_s: float) -> bool:
-        last = self._seq - 1
         deadline = time.monotonic() + timeout_s
         pub = self.telemetry_pub
         assert pub is not None
@@ -803,7 +802,7 @@ class _Chores:
         # when each kept batch may be put again
         due = dict.fromkeys(kept, time.monotonic() + RESEND_AFTER_S)
         wait = dict.fromkeys(kept, RESEND_AFTER_S)
-        since = min(kept, default=last + 1)
+        since = min(kept, default=self._seq)
         ask = encode_sync_query(self.site.role, self.core.boot_ns, since)
         key = self.site.keys.telemetry_sync
         while time.monotonic() < deadline:

@@ -474,12 +474,17 @@ def test_the_arm_view_says_what_is_what(bilateral) -> None:
 # --------------------------------------------------------------------------- helpers
 
 
-def test_channel_energy_meter_pairs_batches_of_either_side() -> None:
-    rng = np.random.default_rng(3)
-    n = 1000
+def _energy_rows(seed: int, n: int) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """n ticks of random master and slave columns, as ChannelEnergyMeter reads them."""
+    rng = np.random.default_rng(seed)
     m = {c: rng.normal(size=n) for c in ("fr_x_N", "fr_y_N", "dx_mps", "dy_mps")}
     s = {c: rng.normal(size=n) for c in ("fe_x_N", "fe_y_N", "dxcmd_x_mps", "dxcmd_y_mps")}
     m["t_s"] = s["t_s"] = np.arange(n) * 1e-3
+    return m, s
+
+
+def test_channel_energy_meter_pairs_batches_of_either_side() -> None:
+    m, s = _energy_rows(3, 1000)
     whole = channel_energy(m, s, 1e-3)
     np.testing.assert_allclose(channel_energy_columns(m, s, 1e-3)["channel_energy_J"], whole)
     meter = ChannelEnergyMeter(1e-3)
@@ -493,11 +498,8 @@ def test_channel_energy_meter_pairs_batches_of_either_side() -> None:
 
 
 def test_channel_energy_meter_stays_in_step_when_a_batch_is_lost() -> None:
-    rng = np.random.default_rng(4)
     n = 300
-    m = {c: rng.normal(size=n) for c in ("fr_x_N", "fr_y_N", "dx_mps", "dy_mps")}
-    s = {c: rng.normal(size=n) for c in ("fe_x_N", "fe_y_N", "dxcmd_x_mps", "dxcmd_y_mps")}
-    m["t_s"] = s["t_s"] = np.arange(n) * 1e-3
+    m, s = _energy_rows(4, n)
     meter = ChannelEnergyMeter(1e-3)
     lost_m, lost_s = range(100, 110), range(200, 210)  # one batch of each side never comes
     got = []
