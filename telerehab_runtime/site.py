@@ -96,6 +96,9 @@ RESEND_BATCHES = 64
 # at the sync, a batch the bridge still lacks this long after its put is put again, then
 # after twice as long each time (a bridge that is merely slow is not flooded) [s]
 RESEND_AFTER_S = 0.25
+# the sender skips a state record with more than this many queued behind it (a sender
+# starved that long, 100 ms at 1 kHz, sends the newest next; the queue stays bounded)
+MAX_SENDER_BEHIND = 100
 # the GIL is handed between threads at least this often [s] (CPython's default is 5 ms, a
 # whole control tick longer than the chores need)
 SWITCH_INTERVAL_S = 0.0002
@@ -235,6 +238,7 @@ class Site:
             core.inbox.set_verifier(verify)
         self.received = 0
         self.timing: TickTiming | None = None
+        self.states_skipped = 0  # by the realtime sender (MAX_SENDER_BEHIND)
         # the latency of every sample taken from the inbox [ns] (`_Chores`)
         self.latency = Quantiles()
         self.files: _Files | None = None
@@ -549,6 +553,7 @@ class Site:
                     wake.set()
         finally:
             sender.stop()
+            self.states_skipped = sender.skipped
             chores.stop_thread()
 
     # -- outputs ----------------------------------------------------------------------------
@@ -575,6 +580,8 @@ class Site:
             "completed": completed,
             "error": error,
             "sent": core.sent,
+            # state records the sender thread skipped, starved with newer ones queued
+            "states_skipped": self.states_skipped,
             "inbox": {**inbox.counters(), "latency_ms": latency.summary(1e6)},
             "auth": self._auth.report(),
             "telemetry": self.chores.report() if self.chores is not None else None,
@@ -650,13 +657,17 @@ class _Sender:
 
     def __init__(
         self,
-        pub: zenoh.Publisher,
+        pub: Any,
         role: str,
         message: Callable[[Any], tuple[bytes, bytes | None]],
+        max_behind: int = MAX_SENDER_BEHIND,
     ) -> None:
-        self._pub = pub
+        self._pub = pub  # a zenoh.Publisher, or anything with its put(payload, attachment=)
         self._message = message
         self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        self._max_behind = max_behind
+        # records not put because newer ones were queued behind them (counted, as a loss)
+        self.skipped = 0
         self.send = self._queue.put
         self._thread = threading.Thread(target=self._loop, name=f"{role}-sender", daemon=True)
         self._thread.start()
@@ -664,7 +675,13 @@ class _Sender:
     def _loop(self) -> None:
         make_helper_realtime()
         pub, get, message = self._pub, self._queue.get, self._message
+        behind, max_behind = self._queue.qsize, self._max_behind
         while (record := get()) is not None:
+            if behind() > max_behind:
+                # starved this long, the newer records supersede it at the peer (its inbox
+                # keeps the newest), and a queue kept whole would grow with the stall
+                self.skipped += 1
+                continue
             payload, attachment = message(record)
             pub.put(payload, attachment=attachment)
 
