@@ -33,6 +33,9 @@ VIZ = "viz"
 # how long the bridge may take to end by itself after the sites and the relay have exited
 # (its linger of 1 s, then the last batches logged and the recording closed) [s]
 BRIDGE_GRACE_S = 5.0
+# how long it may take after a SIGTERM (the final batches waited for, what it still holds
+# logged: at most MAX_QUEUE batches) before it is killed [s]
+BRIDGE_STOP_S = 60.0
 
 
 def free_port() -> int:
@@ -266,7 +269,17 @@ class Launch:
                 bridge.popen.wait(BRIDGE_GRACE_S)
             if bridge.popen.poll() is None:
                 bridge.popen.send_signal(signal.SIGTERM)
-            codes[VIZ] = bridge.popen.wait(timeout_s)
+            try:
+                codes[VIZ] = bridge.popen.wait(BRIDGE_STOP_S if timeout_s is None else timeout_s)
+            except subprocess.TimeoutExpired:
+                log.error(
+                    "the viewer bridge did not end within %g s of SIGTERM; killed it (its "
+                    "recording may lack the last rows; see %s)",
+                    BRIDGE_STOP_S if timeout_s is None else timeout_s,
+                    bridge.log_path,
+                )
+                bridge.popen.kill()
+                codes[VIZ] = bridge.popen.wait()
         return codes
 
     def finish_recording(self) -> str | None:

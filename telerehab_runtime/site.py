@@ -223,9 +223,13 @@ class Site:
         self.role, self.peer = core.role, core.peer
         self.keys = Keys(opts.session)
         self._stop = StopFlag(stop)
-        # from the Zenoh threads: ("d", the peer's sample checked (`Inbox.check`: its record
-        # or why it is dropped), arrival wall clock [ns]) or ("s", a start payload, arrival)
-        self._inbox: queue.SimpleQueue[tuple[str, Any, int]] = queue.SimpleQueue()
+        # from the Zenoh threads: (the peer's sample checked (`Inbox.check`: its record or
+        # why it is dropped), arrival wall clock [ns]), taken by the control thread
+        self._inbox: queue.SimpleQueue[tuple[Any, int]] = queue.SimpleQueue()
+        # the start announcements, waited for on the main thread: a queue.Queue, because
+        # CPython 3.11's SimpleQueue.get(timeout=...) waits forever once a signal handler
+        # has run past its deadline (a SIGTERM then never ends the wait)
+        self._starts: queue.Queue[bytes] = queue.Queue()
         self._out_key = self.keys.outbound(self.role)
         self._in_key = self.keys.inbound(self.role, opts.direct)
         # keys, the start handshake and every control-plane check (control_auth.py)
@@ -261,7 +265,7 @@ class Site:
         arrived = time.time_ns()
         make_helper_realtime()
         # authenticated and decoded here, off the control thread, which only takes it
-        self._inbox.put(("d", self.core.inbox.check(payload, attachment), arrived))
+        self._inbox.put((self.core.inbox.check(payload, attachment), arrived))
 
     def _on_grant(self, sample: zenoh.Sample) -> None:
         if self._lockstep is not None:
@@ -276,7 +280,7 @@ class Site:
         payload = sample.payload.to_bytes()
         # a forged, replayed or malformed start is counted and dropped here
         if self._auth.check_start(payload, att.to_bytes() if att is not None else None):
-            self._inbox.put(("s", payload, time.time_ns()))
+            self._starts.put(payload)
 
     # -- what a tick does besides the core's three calls -------------------------------------
 
@@ -486,17 +490,14 @@ class Site:
             if self._stop.is_set():
                 raise Stopped
             try:
-                kind, item, arrived = self._inbox.get(timeout=0.1)
+                start = decode(self._starts.get(timeout=0.1), Start)
             except queue.Empty:
                 if time.monotonic() > deadline:
                     raise TransportError(
                         f"{self.role}: the {self.peer}'s start did not come within {timeout_s:g} s"
                     ) from None
                 continue
-            if kind == "s":
-                start = decode(item, Start)
-                break
-            self.core.receive_record(item, arrived)
+            break
         local = start.epoch_ns - offset
         now = time.monotonic_ns()
         if not now <= local <= now + 10 * lead_ns:
@@ -541,12 +542,11 @@ class Site:
                 send(state_record(wall()))
                 while True:
                     try:
-                        kind, item, arrived = inbox.get_nowait()
+                        item, arrived = inbox.get_nowait()
                     except queue.Empty:
                         break
-                    if kind == "d":
-                        core.receive_record(item, arrived)
-                        self.received += 1
+                    core.receive_record(item, arrived)
+                    self.received += 1
                 core.step()
                 timing.record(begin, clock())
                 if (k + 1) % every == 0:

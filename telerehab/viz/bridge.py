@@ -94,7 +94,9 @@ class Bridge:
         self._energy: Any = None
         self._last_row_t: dict[str, float] = {}
         self._last_safety: float | None = None
-        self._queue: queue.SimpleQueue[Telemetry] = queue.SimpleQueue()
+        # a queue.Queue: CPython 3.11's SimpleQueue.get(timeout=...) waits forever once a
+        # signal handler has run past its deadline (a SIGTERM then never ends the bridge)
+        self._queue: queue.Queue[Telemetry] = queue.Queue()
         # which batches are held (queued or logged) per (sender, boot): duplicates are
         # dropped, and telemetry_sync tells a leaving site what to send again
         self._held: dict[tuple[str, int], SeqWindow] = {}
