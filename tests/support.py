@@ -12,6 +12,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -140,6 +141,27 @@ class Processes:
                 proc.popen.wait(max(0.1, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
                 proc.kill()
+
+
+# SCHED_FIFO priority of a test thread that times a fault: above the sites' loops (10)
+FAULT_TIMER_PRIORITY = 20
+
+
+@contextlib.contextmanager
+def timing_a_fault() -> Iterator[None]:
+    """Run the block in SCHED_FIFO above the sites' loops, where permitted: a test that
+    freezes a process for 50 ms and then reads the clock must not itself wait behind the
+    realtime processes for the CPU (beside them, on a slow 2-CPU VM, a 0.4 s sleep lasted
+    0.54-0.58 s, and the clock read after a SIGCONT came 130 ms late)."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(FAULT_TIMER_PRIORITY))
+    except (PermissionError, OSError):
+        yield  # the normal scheduler: the fault may last longer than asked
+        return
+    try:
+        yield
+    finally:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
 
 
 def common_args(session: str, out: Path, role: str, clock: str = "lockstep") -> list[str]:

@@ -30,7 +30,7 @@ from common.config import SafetyConfig
 from common.protocol import SAFETY_STATES, Keys
 from telerehab_runtime.tracefile import read_trace
 from telerehab_runtime.transport import ZenohOptions, open_session
-from tests.support import Process, Processes, common_args, free_port
+from tests.support import Process, Processes, common_args, free_port, timing_a_fault
 
 # multiprocess runs of a few seconds each
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
@@ -40,8 +40,10 @@ DURATION = "6"
 WATCHDOG_TICKS = round(SafetyConfig().watchdog_s / 1e-3)
 # after a hold the link caused, RUN again within this long of the link being fresh [ticks]
 RESUME_WITHIN = 300
-# after SIGCONT of a frozen relay or master, its samples fresh again within this long [ticks]
-LINK_BACK_WITHIN = 100
+# after SIGCONT of a frozen relay or master, its samples fresh again at the slave within
+# this long [ms] (measured 24-75 ms on a slow VM: the master works off 400 queued samples
+# and catches up 400 ticks; a link that waited for a reconnection would take seconds)
+LINK_BACK_WITHIN = 150
 # a fault injected once a site reported tick k: its last fresh sample is after k - this
 FAULT_MARGIN = 100
 # ticks after the reported tick within which a fault sent then has surely happened
@@ -49,12 +51,10 @@ FAULT_WINDOW_TICKS = 1500
 
 
 class StatusWatch:
-    """The sites' status messages, to act at a given tick of the run or on a reported state.
-    Each status is kept with the monotonic time it arrived."""
+    """The sites' status messages, to act at a given tick of the run or on a reported state."""
 
     def __init__(self, endpoint: str, session: str) -> None:
         self.last: dict[str, dict[str, Any]] = {}
-        self.arrivals: dict[str, list[tuple[float, int]]] = {}
         self._cond = threading.Condition()
         self._session = open_session(ZenohOptions(mode="client", connect=(endpoint,)))
         self._session.declare_subscriber(Keys(session).status("*"), self._on)
@@ -64,7 +64,6 @@ class StatusWatch:
         with self._cond:
             role = status["role"]
             self.last[role] = status
-            self.arrivals.setdefault(role, []).append((time.monotonic(), status["tick"]))
             self._cond.notify_all()
 
     def wait_for(self, role: str, what: str, ok: Any, timeout_s: float = 30.0) -> None:
@@ -74,16 +73,6 @@ class StatusWatch:
 
     def wait_tick(self, role: str, tick: int, timeout_s: float = 30.0) -> None:
         self.wait_for(role, f"tick {tick}", lambda s: s["tick"] >= tick, timeout_s)
-
-    def tick_at(self, role: str, when: float, known_by: float) -> float:
-        """The role's tick at monotonic time `when`, from its last status that arrived by
-        `known_by` (a realtime site's ticks are locked to its clock, 1 ms each; statuses
-        routed through a frozen relay arrive late)."""
-        with self._cond:
-            before = [(t, k) for t, k in self.arrivals.get(role, []) if t <= known_by]
-        assert before, f"no status from {role} by {known_by}"
-        t, k = before[-1]
-        return k + (when - t) * 1e3
 
     def close(self) -> None:
         self._session.close()
@@ -256,9 +245,10 @@ def test_relay_frozen_for_50_ms_rides_through(
     endpoint, p = start_realtime(procs, tmp_path, "stall")
     watch = watch_factory(endpoint, "stall")
     watch.wait_tick("slave", 2000)
-    p["netem"].signal(signal.SIGSTOP)
-    time.sleep(0.05)  # the fault itself: the relay is frozen for 50 ms
-    p["netem"].signal(signal.SIGCONT)
+    with timing_a_fault():
+        p["netem"].signal(signal.SIGSTOP)
+        time.sleep(0.05)  # the fault itself: the relay is frozen for 50 ms
+        p["netem"].signal(signal.SIGCONT)
     assert p["slave"].wait(60) == 0, p["slave"].output
     assert p["master"].wait(60) == 0, p["master"].output
     s = assert_safe(tmp_path)
@@ -282,11 +272,11 @@ def test_frozen_past_the_watchdog_holds_then_resumes_within_300_ms(
     endpoint, p = start_realtime(procs, tmp_path, session)
     watch = watch_factory(endpoint, session)
     watch.wait_tick("slave", 2000)
-    stopped = time.monotonic()
-    p[role].signal(signal.SIGSTOP)
-    time.sleep(0.4)  # the fault itself
-    p[role].signal(signal.SIGCONT)
-    cont_tick = watch.tick_at("slave", time.monotonic(), known_by=stopped)
+    with timing_a_fault():
+        p[role].signal(signal.SIGSTOP)
+        time.sleep(0.4)  # the fault itself
+        p[role].signal(signal.SIGCONT)
+        cont_ns = time.monotonic_ns()  # CLOCK_MONOTONIC: the clock of the sites' tick times
     assert p["slave"].wait(60) == 0, p["slave"].output
     assert p["master"].wait(60) == 0, p["master"].output
     s = assert_safe(tmp_path)
@@ -295,17 +285,22 @@ def test_frozen_past_the_watchdog_holds_then_resumes_within_300_ms(
     back, resumed = resume_after(s, hold)
     assert resumed - back <= RESUME_WITHIN, f"RUN {resumed - back} ms after the link was back"
     # and the link itself fresh again soon after SIGCONT: the relay (or the master) first
-    # works off what queued up in its sockets during the freeze, 20-60 ms on a slow VM
-    assert back - cont_tick <= LINK_BACK_WITHIN, f"link fresh {back - cont_tick:.0f} ms after"
+    # works off what queued up in its sockets during the freeze, 20-60 ms on a slow VM; when
+    # the slave's tick `back` began, on its own clock (a tick estimated from its statuses
+    # was off by up to 170 ms on a slow VM)
+    began = read_trace(tmp_path / "slave" / "slave_timing").column("start_ns").to_numpy()
+    back_ms = (int(began[back]) - cont_ns) / 1e6
+    assert back_ms <= LINK_BACK_WITHIN, f"link fresh {back_ms:.0f} ms after SIGCONT"
 
 
 def test_relay_frozen_for_2_s_then_a_burst(procs: Processes, tmp_path: Path, watch_factory) -> None:
     endpoint, p = start_realtime(procs, tmp_path, "freeze")
     watch = watch_factory(endpoint, "freeze")
     watch.wait_tick("slave", 1500)
-    p["netem"].signal(signal.SIGSTOP)
-    time.sleep(2.0)  # the fault itself: the relay is frozen for 2 s
-    p["netem"].signal(signal.SIGCONT)
+    with timing_a_fault():
+        p["netem"].signal(signal.SIGSTOP)
+        time.sleep(2.0)  # the fault itself: the relay is frozen for 2 s
+        p["netem"].signal(signal.SIGCONT)
     assert p["slave"].wait(60) == 0, p["slave"].output
     assert p["master"].wait(60) == 0, p["master"].output
     s = assert_safe(tmp_path)
