@@ -285,7 +285,7 @@ def test_frozen_past_the_watchdog_holds_then_resumes_within_300_ms(
     back, resumed = resume_after(s, hold)
     assert resumed - back <= RESUME_WITHIN, f"RUN {resumed - back} ms after the link was back"
     # and the link itself fresh again soon after SIGCONT: the relay (or the master) first
-    # works off what queued up in its sockets during the freeze, 20-60 ms on a slow VM; when
+    # works off what queued up in its sockets during the freeze, 24-75 ms on a slow VM; when
     # the slave's tick `back` began, on its own clock (a tick estimated from its statuses
     # was off by up to 170 ms on a slow VM)
     began = read_trace(tmp_path / "slave" / "slave_timing").column("start_ns").to_numpy()
