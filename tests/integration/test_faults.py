@@ -256,8 +256,11 @@ def test_relay_frozen_for_50_ms_rides_through(
     # around the fault (sent once the slave reported tick 2000): a later freeze of the whole
     # machine, both sites' loops at once (seen: 87 ms), is not the relay's
     gap = longest_gap(s, 2000, 2000 + FAULT_WINDOW_TICKS)
-    # the relay may have been a few ms behind when it froze, which shortens the gap seen
-    assert gap >= 35, f"longest link gap {gap} ms: the stall was not seen"
+    # the stall was there: without it the longest gap is a few ms on a quiet VM. What the
+    # slave sees is shorter than the 50 ms freeze by what it, or the relay, had queued but
+    # not yet taken when the relay froze: 31 ms seen on a VM whose bare 1 kHz loop missed 6 %
+    # of its ticks (the freeze itself is timed in SCHED_FIFO: 50 ms)
+    assert gap >= 20, f"longest link gap {gap} ms: the stall was not seen"
     assert gap < WATCHDOG_TICKS, f"longest link gap {gap} ms; site loop stalls {stalls}"
     assert not hold_onsets(s, stalls), f"held; site loop stalls {stalls}"
 
