@@ -59,7 +59,9 @@ LONG_MS = (50.0, 150.0)
 RUN, DEGRADED, HOLD = (SAFETY_STATES.index(s) for s in ("RUN", "DEGRADED", "HOLD"))
 
 
-def tick_times(n: int, dt_ns: int, rng: random.Random, p: float, mean_ms: float, long_p: float):
+def tick_times(
+    n: int, dt_ns: int, rng: random.Random, p: float, mean_ms: float, long_p: float
+) -> list[int]:
     """When each of n ticks begins [ns]: due at k·dt, after the previous tick's work, later
     by a stall where one falls."""
     begins, free = [], 0

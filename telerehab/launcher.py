@@ -269,13 +269,14 @@ class Launch:
                 bridge.popen.wait(BRIDGE_GRACE_S)
             if bridge.popen.poll() is None:
                 bridge.popen.send_signal(signal.SIGTERM)
+            stop_s = BRIDGE_STOP_S if timeout_s is None else timeout_s
             try:
-                codes[VIZ] = bridge.popen.wait(BRIDGE_STOP_S if timeout_s is None else timeout_s)
+                codes[VIZ] = bridge.popen.wait(stop_s)
             except subprocess.TimeoutExpired:
                 log.error(
                     "the viewer bridge did not end within %g s of SIGTERM; killed it (its "
                     "recording may lack the last rows; see %s)",
-                    BRIDGE_STOP_S if timeout_s is None else timeout_s,
+                    stop_s,
                     bridge.log_path,
                 )
                 bridge.popen.kill()

@@ -490,14 +490,14 @@ class Site:
             if self._stop.is_set():
                 raise Stopped
             try:
-                start = decode(self._starts.get(timeout=0.1), Start)
+                payload = self._starts.get(timeout=0.1)
+                break
             except queue.Empty:
                 if time.monotonic() > deadline:
                     raise TransportError(
                         f"{self.role}: the {self.peer}'s start did not come within {timeout_s:g} s"
                     ) from None
-                continue
-            break
+        start = decode(payload, Start)
         local = start.epoch_ns - offset
         now = time.monotonic_ns()
         if not now <= local <= now + 10 * lead_ns:
