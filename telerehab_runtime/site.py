@@ -78,10 +78,15 @@ log = logging.getLogger(__name__)
 WIND_DOWN_S = 2.0
 # samples arrived before the rejection check says anything (a wrong key is otherwise silent)
 WARN_AFTER_SAMPLES = 100
-# the chores run every this many ticks, and a telemetry batch holds this many rows
+# the chores run every this many ticks, and a telemetry batch holds this many rows (more are
+# split: TELEMETRY_MAX_ROWS)
 TELEMETRY_EVERY = 10
 # every this many chores passes (1 s), threads started since are put in SCHED_FIFO too
 PROMOTE_EVERY = 100
+# the most rows in one telemetry batch: a chores thread starved for a while, or the wind-down,
+# has more rows at once; they go in batches of at most this many (~30 kB: well under the
+# protocol's MAX_TELEMETRY_ROWS, and one Zenoh batch, never fragments) [rows]
+TELEMETRY_MAX_ROWS = 100
 # telemetry batches held while no viewer listens yet (sent once one does) [batches]
 MAX_TELEMETRY_BACKLOG = 3000
 # held batches sent per chores pass once a viewer listens (the new one included): 4 catch up
@@ -851,19 +856,26 @@ class _Chores:
     def _send_telemetry(
         self, first: int, data: np.ndarray, timing: dict[str, np.ndarray] | None, final: bool
     ) -> None:
-        """One batch of rows and events; held back (bounded) while nobody listens."""
+        """The rows and events in batches of at most TELEMETRY_MAX_ROWS rows (the events with
+        the first, `final` on the last); held back (bounded) while nobody listens."""
         events, self._events_cursor = self.core.events_since(self._events_cursor)
         wall = None
         if timing is not None and len(timing["start_ns"]) == len(data):
-            wall = (timing["start_ns"] + self._wall_offset_ns).astype("<i8").tobytes()
+            wall = (timing["start_ns"] + self._wall_offset_ns).astype("<i8")
         if not len(data) and not events and not final:
             return
-        batch = Telemetry(
-            self.site.role, self.core.boot_ns, self._seq, first, self._columns,
-            data.astype("<f8").tobytes(), wall, tuple(events) or None, None, final or None,
-        )  # fmt: skip
-        self._backlog.append((self._seq, encode(batch)))
-        self._seq += 1
+        rows = data.astype("<f8")
+        starts = range(0, max(len(rows), 1), TELEMETRY_MAX_ROWS)
+        for i in starts:
+            last = i == starts[-1]
+            chunk = slice(i, i + TELEMETRY_MAX_ROWS)
+            batch = Telemetry(
+                self.site.role, self.core.boot_ns, self._seq, first + i, self._columns,
+                rows[chunk].tobytes(), None if wall is None else wall[chunk].tobytes(),
+                (tuple(events) or None) if i == 0 else None, None, (final and last) or None,
+            )  # fmt: skip
+            self._backlog.append((self._seq, encode(batch)))
+            self._seq += 1
         pub = self.telemetry_pub
         assert pub is not None
         if not pub.matching_status.matching:

@@ -65,6 +65,8 @@ SITES = ("master", "slave")
 # until it caught up); past this it drops the oldest, counted, so that its memory stays
 # bounded and what it shows stays current. The sites' trace files hold every row.
 MAX_QUEUE = 2048
+# rejected payloads described in the summary (key, size, reason; the first ones)
+MAX_REJECTED_EXAMPLES = 5
 
 
 class Bridge:
@@ -104,6 +106,8 @@ class Bridge:
         self.batches: Counter[str] = Counter()
         self.rows: Counter[str] = Counter()
         self.rejected: Counter[str] = Counter()
+        # the first rejected payloads: where they came from and why (for a bug report)
+        self.rejected_examples: list[dict[str, Any]] = []
         self.finals: set[str] = set()
         self._settings: dict[str, str] = {}
         self.duplicates: Counter[str] = Counter()
@@ -152,7 +156,7 @@ class Bridge:
         try:
             batch = decode(payload, Telemetry)
         except ProtocolError as exc:
-            self.rejected[exc.reason] += 1
+            self._reject(str(sample.key_expr), payload, exc)
             return
         with self._seq_lock:
             key = (batch.role, batch.boot)
@@ -178,6 +182,20 @@ class Bridge:
                     )
                 self.behind[oldest.role] += 1
         self.max_queue = max(self.max_queue, size)
+
+    def _reject(self, key: str, payload: bytes, exc: ProtocolError) -> None:
+        """Count a payload that is not a valid batch (dropped, never logged); describe the
+        first ones, and warn once per reason."""
+        if not self.rejected[exc.reason]:
+            log.warning(
+                "telerehab-viz: dropped a telemetry payload on %s (%d bytes): %s",
+                key, len(payload), exc,
+            )  # fmt: skip
+        self.rejected[exc.reason] += 1
+        if len(self.rejected_examples) < MAX_REJECTED_EXAMPLES:
+            self.rejected_examples.append(
+                {"key": key, "bytes": len(payload), "reason": exc.reason, "detail": exc.detail}
+            )
 
     def _on_sync(self, query: zenoh.Query) -> None:
         """A sender asks which of its batches the bridge holds: the newest seq (-1: none)
@@ -227,6 +245,7 @@ class Bridge:
             "batches": dict(self.batches),
             "rows": dict(self.rows),
             "rejected": dict(self.rejected),
+            "rejected_examples": self.rejected_examples,
             # batches lost on the way (DROP congestion control) and never sent again
             "gaps": self.gaps(),
             "duplicates": dict(self.duplicates),

@@ -88,7 +88,8 @@ def link() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
 
 
 def send(chores: _Chores, n: int) -> None:
-    """n batches of 10 rows, the last one final (the wind-down's: 200 rows)."""
+    """n passes of 10 rows, the last one final (the wind-down's 200 rows: two batches, the
+    second final)."""
     for i in range(n):
         final = i == n - 1
         rows = np.zeros((200 if final else 10, len(COLUMNS)))
@@ -112,9 +113,9 @@ def test_the_final_batch_lost_on_the_way_is_put_again(link: Any) -> None:
     send(chores, 6)
     assert chores.sync(site_side, timeout_s=5.0)
     assert (bridge.lost, chores.resent) == (1, 1)
-    assert bridge.seqs() == [0, 1, 2, 3, 4, 5]
+    assert bridge.seqs() == [0, 1, 2, 3, 4, 5, 6]
     assert bridge.bridge.gaps() == {} and not bridge.bridge.duplicates
-    assert chores.report() == {"batches": 6, "resent": 1, "synced": True}
+    assert chores.report() == {"batches": 7, "resent": 1, "synced": True}
 
 
 def test_a_batch_that_never_arrives_ends_the_sync_unconfirmed(
@@ -129,8 +130,8 @@ def test_a_batch_that_never_arrives_ends_the_sync_unconfirmed(
     # put again after 0.2, 0.4 and 0.8 s more (at 0.2, 0.6 and 1.4 s; the next at 3.0 s):
     # not in a busy loop, and not every 0.2 s (10 puts by 2 s)
     assert chores.resent == 3
-    assert bridge.seqs() == [0, 1]
-    assert bridge.bridge.gaps() == {}  # the newest it holds is 1: nothing missing below it
+    assert bridge.seqs() == [0, 1, 2]
+    assert bridge.bridge.gaps() == {}  # the newest it holds is 2: nothing missing below it
 
 
 def test_a_batch_that_arrives_twice_is_logged_once(link: Any) -> None:
@@ -146,8 +147,8 @@ def test_a_batch_that_arrives_twice_is_logged_once(link: Any) -> None:
     # the duplicates may still be on the way: wait for them (bounded) by the counter
     deadline = threading.Event()
     for _ in range(200):
-        if sum(bridge.bridge.duplicates.values()) == 2:
+        if sum(bridge.bridge.duplicates.values()) == 3:
             break
         deadline.wait(0.01)
-    assert bridge.bridge.duplicates == {"slave": 2}
-    assert bridge.seqs() == [0, 1]
+    assert bridge.bridge.duplicates == {"slave": 3}
+    assert bridge.seqs() == [0, 1, 2]

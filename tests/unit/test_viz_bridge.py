@@ -104,9 +104,10 @@ def test_the_bridge_is_made_nice_from_outside_and_a_gone_one_is_no_error() -> No
 
 
 class FakeSample:
-    def __init__(self, payload: bytes) -> None:
+    def __init__(self, payload: bytes, key: str = "telerehab/s/telemetry/master") -> None:
         self.payload = self
         self._bytes = payload
+        self.key_expr = key
 
     def to_bytes(self) -> bytes:
         return self._bytes
@@ -135,3 +136,25 @@ def test_a_bridge_that_falls_behind_drops_the_oldest_and_counts_them(
     for t in logged.values():  # batches 40-64 of each: ticks 400-649, in order
         assert np.allclose(t, np.arange(400, 650) * 1e-3)
     assert b.gaps() == {}  # they arrived: the sync does not ask for them again
+
+
+def test_a_payload_that_is_no_batch_is_dropped_counted_and_described(
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    clock = [0.0]
+    b = _bridge("spawn", monkeypatch, clock)
+    good = encode(_batch("master", 0, 0, MASTER_COLUMNS, 10))
+    for payload in (good[:-3], b"\xc1", good[:-3]):
+        b._on_sample(FakeSample(payload, "telerehab/s/telemetry/slave"))  # type: ignore[arg-type]
+    b._on_sample(FakeSample(good))  # type: ignore[arg-type]
+    assert b.rejected == {"undecodable": 3}
+    assert b._queue.qsize() == 1
+    assert b.rejected_examples[0] == {
+        "key": "telerehab/s/telemetry/slave",
+        "bytes": len(good) - 3,
+        "reason": "undecodable",
+        "detail": "ValueError",
+    }
+    assert len(b.rejected_examples) == 3
+    warned = [r.getMessage() for r in caplog.records if "dropped a telemetry" in r.getMessage()]
+    assert len(warned) == 1 and "telemetry/slave" in warned[0]
