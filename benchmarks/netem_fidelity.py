@@ -87,7 +87,7 @@ def build_parser() -> argparse.ArgumentParser:
 def model_delays_ns(spec: NetemSpec, seed: int, n: int) -> np.ndarray:
     """The delay [ns] the relay's m2s channel draws for each of its first n messages, -1 for
     a lost one: the same seeded model, fed n messages 1 ms apart, offline."""
-    channel = make_channel(spec, channel_seed(seed, "m2s"))
+    channel = make_channel(spec, channel_seed(seed, "m2s"), recent=n)
     for i in range(n):
         channel.push(i.to_bytes(4, "big"), i * PERIOD_NS)
     out = channel.pop_due(1 << 62)

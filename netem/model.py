@@ -72,6 +72,7 @@ import numpy as np
 
 from common.errors import NetemSpecError
 from common.netem_spec import FourStateLoss, GilbertElliottLoss, NetemSpec, RandomLoss, TraceRow
+from common.quantiles import Quantiles
 
 # --------------------------------------------------------------------------- tc's tables
 
@@ -141,10 +142,11 @@ def _u32(probability: float) -> int:
 
 # --------------------------------------------------------------------------- statistics
 
-# Latency samples kept for the percentiles; beyond this the most recent ones are kept.
-MAX_LATENCY_SAMPLES: Final = 1 << 21
-# they are held in chunks of this many (allocated whole, never grown)
-LATENCY_CHUNK: Final = 1 << 16
+# the most recent latency samples a channel keeps, for live figures (`recent_latency_ns`)
+# and `ChannelStats.latency_samples_ns`; the percentiles cover every sample (`Quantiles`)
+RECENT_LATENCIES: Final = 1 << 13
+# samples binned into the percentiles at a time
+LATENCY_FOLD: Final = 1 << 12
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -173,6 +175,10 @@ class ChannelStats:
     latency_count: int = 0
     latency_sum_ns: int = 0
     latency_max_ns: int = 0
+    # p50 and p99 of all delivered messages' latencies [ns] (to ~0.1 %, exact for equal
+    # ones; None in a snapshot taken without them)
+    latency_p50_ns: float | None = None
+    latency_p99_ns: float | None = None
 
     @property
     def dropped(self) -> int:
@@ -184,13 +190,10 @@ class ChannelStats:
         if self.latency_count == 0:
             return {"p50": None, "p99": None, "mean": None, "max": None}
         mean, top = self.latency_sum_ns / self.latency_count / 1e6, self.latency_max_ns / 1e6
-        if not self.latency_samples_ns:  # a snapshot taken without them (`samples=False`)
-            return {"p50": None, "p99": None, "mean": mean, "max": top}
-        # numpy sorts the (up to 2^21) samples in C; the arithmetic stays on Python ints
-        ordered = np.sort(np.frombuffer(self.latency_samples_ns, dtype=np.int64)).tolist()
+        p50, p99 = self.latency_p50_ns, self.latency_p99_ns
         return {
-            "p50": _percentile(ordered, 0.50) / 1e6,
-            "p99": _percentile(ordered, 0.99) / 1e6,
+            "p50": None if p50 is None else p50 / 1e6,
+            "p99": None if p99 is None else p99 / 1e6,
             "mean": mean,
             "max": top,
         }
@@ -211,75 +214,68 @@ class ChannelStats:
         }
 
 
-def _percentile(ordered: list[int], quantile: float) -> float:
-    position = (len(ordered) - 1) * quantile
-    low = math.floor(position)
-    high = min(low + 1, len(ordered) - 1)
-    return ordered[low] + (ordered[high] - ordered[low]) * (position - low)
-
-
 class _LatencyLog:
-    """Latency samples [ns], the most recent ones in fixed chunks, plus exact count, sum and
-    max over all.
+    """Latency samples [ns] in fixed memory: exact count, sum and max, percentiles of all of
+    them to ~0.1 % (`Quantiles`), and the most recent `keep` ones in a ring.
 
-    The chunks are allocated whole and never grow (one array appended to up to 2^21 samples
-    is reallocated and copied, megabytes at a time, as it grows: inside the relay's lock).
-    Once MAX_LATENCY_SAMPLES are held, the oldest chunk is dropped (between MAX -
-    LATENCY_CHUNK and MAX are kept)."""
+    A relay runs for as long as a session does: keeping every sample (8 B a message, both
+    directions at 1 kHz) grew it by ~10 MB per 10 minutes."""
 
-    __slots__ = ("_chunks", "_fill", "count", "max_ns", "sum_ns")
+    __slots__ = ("_block", "_fill", "_quantiles", "_ring", "count", "max_ns", "sum_ns")
 
-    def __init__(self) -> None:
-        self._chunks: list[array[int]] = []
-        self._fill = 0  # samples in the last chunk
+    def __init__(self, keep: int = RECENT_LATENCIES) -> None:
+        if keep < 1:
+            raise ValueError(f"a latency log keeps at least one recent sample, not {keep}")
+        self._ring = array("q", bytes(8 * keep))
+        self._block = array("q", bytes(8 * LATENCY_FOLD))  # samples not binned yet
+        self._fill = 0
+        self._quantiles = Quantiles()
         self.count = 0
         self.sum_ns = 0
         self.max_ns = 0
 
     @property
     def samples(self) -> array[int]:
-        """Every sample held, oldest first (a copy)."""
-        out = array("q")
-        for chunk in self._chunks[:-1]:
-            out.extend(chunk)
-        if self._chunks:
-            out.extend(self._chunks[-1][: self._fill])
-        return out
+        """The most recent samples held (up to `keep`), oldest first (a copy)."""
+        return self.recent(len(self._ring))
 
     def recent(self, n: int) -> array[int]:
         """The last n samples recorded (fewer if fewer are held), oldest first."""
-        out: list[array[int]] = []
-        need = n
-        last = True
-        for chunk in reversed(self._chunks):
-            if need <= 0:
-                break
-            held = chunk[: self._fill] if last else chunk
-            last = False
-            take = held[max(0, len(held) - need) :]
-            out.append(take)
-            need -= len(take)
-        result = array("q")
-        for part in reversed(out):
-            result.extend(part)
-        return result
+        ring = self._ring
+        n = max(0, min(n, self.count, len(ring)))
+        end = self.count % len(ring)
+        if n <= end:
+            return ring[end - n : end]
+        return ring[len(ring) - (n - end) :] + ring[:end]
 
-    def snapshot(self, samples: bool) -> array[int]:
-        return self.samples if samples else array("q")
+    def percentiles_ns(self) -> tuple[float | None, float | None]:
+        """p50 and p99 of every sample recorded."""
+        if self._fill:
+            self._quantiles.add(np.frombuffer(self._block, dtype=np.int64)[: self._fill])
+            self._fill = 0
+        p50, p99 = self._quantiles.percentiles((50, 99))
+        return p50, p99
 
     def record(self, latency_ns: int) -> None:
-        size = min(LATENCY_CHUNK, MAX_LATENCY_SAMPLES)
-        if not self._chunks or self._fill == size:
-            if len(self._chunks) * size >= MAX_LATENCY_SAMPLES:
-                self._chunks.pop(0)
-            self._chunks.append(array("q", bytes(8 * size)))
-            self._fill = 0
-        self._chunks[-1][self._fill] = latency_ns
+        ring = self._ring
+        ring[self.count % len(ring)] = latency_ns
+        block = self._block
+        block[self._fill] = latency_ns
         self._fill += 1
+        if self._fill == len(block):
+            self._quantiles.add(np.frombuffer(block, dtype=np.int64))
+            self._fill = 0
         self.count += 1
         self.sum_ns += latency_ns
         if latency_ns > self.max_ns:
             self.max_ns = latency_ns
+
+    def snapshot(self, samples: bool) -> tuple[array[int], float | None, float | None]:
+        """The recent samples, p50 and p99 for a ChannelStats (`samples=False`: none of them,
+        for a 10 Hz display)."""
+        if not samples:
+            return array("q"), None, None
+        return (self.samples, *self.percentiles_ns())
 
 
 # --------------------------------------------------------------------------- interface
@@ -306,8 +302,8 @@ class Channel(Protocol):
         ...
 
     def stats(self, samples: bool = True) -> ChannelStats:
-        """A snapshot of the counters (`samples=False`: without the latency samples, so
-        without percentiles; a copy of up to 2^21 of them is not for a 10 Hz display)."""
+        """A snapshot of the counters (`samples=False`: without the recent latency samples
+        and the percentiles, for a 10 Hz display)."""
         ...
 
     def recent_latency_ns(self, n: int) -> array[int]:
@@ -345,7 +341,9 @@ class PerfectLink:
 
     __slots__ = ("_clock_ns", "_inner", "_latency", "_queue", "_seed", "_sent", "_spec")
 
-    def __init__(self, spec: NetemSpec | None = None, seed: int = 0) -> None:
+    def __init__(
+        self, spec: NetemSpec | None = None, seed: int = 0, *, recent: int = RECENT_LATENCIES
+    ) -> None:
         spec = NetemSpec() if spec is None else spec
         if not spec.is_perfect:
             raise NetemSpecError(
@@ -357,7 +355,7 @@ class PerfectLink:
         self._queue: deque[tuple[bytes, int]] = deque()
         self._clock_ns = -(1 << 63)
         self._sent = 0
-        self._latency = _LatencyLog()
+        self._latency = _LatencyLog(recent)
         self._inner: NetemChannel | None = None
 
     def push(self, payload: bytes, now_ns: int) -> None:
@@ -425,6 +423,7 @@ class PerfectLink:
         if self._inner is not None:
             return self._inner.stats(samples)
         log = self._latency
+        recent, p50, p99 = log.snapshot(samples)
         return ChannelStats(
             sent=self._sent,
             delivered=log.count,
@@ -433,10 +432,12 @@ class PerfectLink:
             reordered=0,
             corrupted=0,
             in_flight=len(self._queue),
-            latency_samples_ns=log.snapshot(samples),
+            latency_samples_ns=recent,
             latency_count=log.count,
             latency_sum_ns=log.sum_ns,
             latency_max_ns=log.max_ns,
+            latency_p50_ns=p50,
+            latency_p99_ns=p99,
         )
 
 
@@ -499,7 +500,7 @@ class NetemChannel:
         "_trace_index",
     )
 
-    def __init__(self, spec: NetemSpec, seed: int) -> None:
+    def __init__(self, spec: NetemSpec, seed: int, *, recent: int = RECENT_LATENCIES) -> None:
         self._rng = random.Random(seed)
         # Bound once: it is called several times per message in the 1 kHz loop.
         self._getrandbits = self._rng.getrandbits
@@ -515,7 +516,7 @@ class NetemChannel:
         self._duplicated = 0
         self._reordered = 0
         self._corrupted = 0
-        self._latency = _LatencyLog()
+        self._latency = _LatencyLog(recent)
         self._configure(spec)
 
     # ----------------------------------------------------------------------- configuration
@@ -807,6 +808,7 @@ class NetemChannel:
 
     def stats(self, samples: bool = True) -> ChannelStats:
         log = self._latency
+        recent, p50, p99 = log.snapshot(samples)
         return ChannelStats(
             sent=self._sent,
             delivered=self._delivered,
@@ -816,19 +818,22 @@ class NetemChannel:
             reordered=self._reordered,
             corrupted=self._corrupted,
             in_flight=len(self._heap),
-            latency_samples_ns=log.snapshot(samples),
+            latency_samples_ns=recent,
             latency_count=log.count,
             latency_sum_ns=log.sum_ns,
             latency_max_ns=log.max_ns,
+            latency_p50_ns=p50,
+            latency_p99_ns=p99,
         )
 
 
-def make_channel(spec: NetemSpec, seed: int) -> Channel:
-    """A channel for `spec`: a PerfectLink for a perfect spec, else a seeded NetemChannel.
+def make_channel(spec: NetemSpec, seed: int, *, recent: int = RECENT_LATENCIES) -> Channel:
+    """A channel for `spec`: a PerfectLink for a perfect spec, else a seeded NetemChannel;
+    it keeps the latencies of the last `recent` messages delivered.
 
     Either can be reconfigured to any spec later (a PerfectLink then turns into the
     NetemChannel it would have been).
     """
     if spec.is_perfect:
-        return PerfectLink(spec, seed)
-    return NetemChannel(spec, seed)
+        return PerfectLink(spec, seed, recent=recent)
+    return NetemChannel(spec, seed, recent=recent)

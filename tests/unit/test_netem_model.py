@@ -7,6 +7,7 @@ import math
 from fractions import Fraction
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from common.errors import NetemSpecError
@@ -587,22 +588,28 @@ def test_latency_percentiles_interpolate_like_numpy() -> None:
 def test_recent_latencies_across_the_ring_and_a_snapshot_without_samples(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    """The live figure reads the last n latencies, oldest first, also once the bounded ring
-    has wrapped; a snapshot without samples keeps every count and has no percentiles."""
+    """The live figure reads the last n latencies, oldest first, also once the fixed ring
+    has wrapped; the percentiles cover every sample (binned a block at a time, the last
+    partial block too); a snapshot without samples keeps every count and has no
+    percentiles."""
     import netem.model as model
 
-    monkeypatch.setattr(model, "MAX_LATENCY_SAMPLES", 6)
-    monkeypatch.setattr(model, "LATENCY_CHUNK", 2)
-    log = model._LatencyLog()
+    monkeypatch.setattr(model, "LATENCY_FOLD", 4)
+    log = model._LatencyLog(keep=5)
     for ns in range(3):
         log.record(ns)
     assert list(log.recent(2)) == [1, 2] and list(log.recent(9)) == [0, 1, 2]
-    for ns in range(3, 9):  # 9 samples into 3 chunks of 2: the oldest chunks are dropped
+    for ns in range(3, 9):  # 9 samples into a ring of 5: the oldest are overwritten
         log.record(ns)
     assert [list(log.recent(n)) for n in (0, 1, 2, 3, 4, 9)] == [
         [], [8], [7, 8], [6, 7, 8], [5, 6, 7, 8], [4, 5, 6, 7, 8],
     ]  # fmt: skip
     assert list(log.samples) == [4, 5, 6, 7, 8] and log.count == 9 and log.max_ns == 8
+    # every sample, as numpy has them (exact below 1024 ns)
+    assert log.percentiles_ns() == (np.percentile(range(9), 50), np.percentile(range(9), 99))
+    log.record(9)  # the ring's end at its start
+    assert list(log.recent(3)) == [7, 8, 9] and list(log.samples) == [5, 6, 7, 8, 9]
+    assert log.percentiles_ns() == (np.percentile(range(10), 50), np.percentile(range(10), 99))
     channel = make_channel(parse_netem("delay 1ms"), seed=1)
     for i in range(4):
         channel.push(b"x", i * 1000)
@@ -610,5 +617,24 @@ def test_recent_latencies_across_the_ring_and_a_snapshot_without_samples(
     full, light = channel.stats(), channel.stats(samples=False)
     assert list(channel.recent_latency_ns(2)) == [1_000_000, 1_000_000]
     assert light.delivered == full.delivered == 4 and len(light.latency_samples_ns) == 0
+    assert list(full.latency_samples_ns) == [1_000_000] * 4
     assert full.latency_ms()["p50"] == 1.0 and light.latency_ms()["p50"] is None
     assert light.latency_ms()["max"] == full.latency_ms()["max"] == 1.0
+
+
+def test_a_long_links_latency_log_stays_small_and_its_percentiles_close() -> None:
+    """A session's worth of latencies (10 minutes at 1 kHz): the log holds a fixed ring and
+    bins, and its p50 and p99 are numpy's to 0.1 %."""
+    import netem.model as model
+
+    rng = np.random.default_rng(3)
+    samples = rng.gamma(4.0, 5e6, size=600_000).astype(np.int64) + 20_000_000
+    log = model._LatencyLog()
+    for ns in samples.tolist():
+        log.record(ns)
+    assert len(log.samples) == model.RECENT_LATENCIES
+    assert list(log.samples) == samples[-model.RECENT_LATENCIES :].tolist()
+    p50, p99 = log.percentiles_ns()
+    assert p50 == pytest.approx(np.percentile(samples, 50), rel=1e-3)
+    assert p99 == pytest.approx(np.percentile(samples, 99), rel=1e-3)
+    assert log.count == len(samples) and log.sum_ns == int(samples.sum())
