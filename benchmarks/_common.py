@@ -405,7 +405,8 @@ def machine_note() -> str:
     return (
         f"{os.cpu_count()} CPUs ({model}), load average {load}, Python "
         f"{sys.version.split()[0]}, {time.strftime('%Y-%m-%d %H:%M')}; {code_note()}; "
-        f"CPU speed: {python_loop_ms():.0f} ms per 10^6 iterations of a Python loop, best of 5"
+        f"CPU speed: {python_loop_ms():.0f} ms per 10^6 iterations of a Python loop, best of "
+        f"5; the in-process engine {engine_tick_us():.0f} µs per tick, best of 3"
     )
 
 
@@ -420,6 +421,25 @@ def python_loop_ms() -> float:
             s += i
         best = min(best, time.perf_counter() - t)
     return 1e3 * best
+
+
+def engine_tick_us() -> float:
+    """How fast this machine runs this project's code now: the in-process engine's wall
+    time per tick over 2 s of the default run, best of 3 [µs]. The Python loop above can
+    read fast while the engine runs 3x slower (42 µs a tick on a quiet VM of this kind,
+    130-160 µs on 2026-12-16 at 18:25, with the loop at 65 ms): neighbours on the host
+    presumably take the caches, which a 10^6-iteration loop does not need."""
+    from telerehab.engine import run_inproc
+    from telerehab_runtime.files import load_config, load_trajectory
+
+    cfg = load_config(None, ["run.duration_s=2.0"])
+    trajectory = load_trajectory(cfg)
+    best = float("inf")
+    for _ in range(3):
+        t = time.perf_counter()
+        run_inproc(cfg, trajectory)
+        best = min(best, time.perf_counter() - t)
+    return 1e6 * best / round(cfg.run.duration_s / cfg.run.dt_s)
 
 
 def _proc_table() -> dict[int, tuple[int, int, int, int, str]]:

@@ -47,7 +47,14 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _common import REPO, Children, free_tcp_port, machine_note, python_loop_ms
+from _common import (
+    REPO,
+    Children,
+    engine_tick_us,
+    free_tcp_port,
+    machine_note,
+    python_loop_ms,
+)
 
 from common.protocol import SAFETY_STATES
 
@@ -438,7 +445,7 @@ def summarise(
         f"machine stall: median {o['median']:.3f} worst {o['worst']:.3f}; the probe beside: "
         f"median {pr['median']:.3f} worst {pr['worst']:.3f} (bare loop alone "
         f"{100 * base['miss_rate']:.3f}; CPU speed {base['python_loop_ms']:.0f} ms per 10^6 "
-        "loop iterations)\n"
+        f"loop iterations, the engine in process {base['engine_tick_us']:.0f} µs per tick)\n"
         f"             jitter p99 µs median {out['jitter_p99_us']['median']:.0f} worst "
         f"{out['jitter_p99_us']['worst']:.0f} (bare loop {base['jitter_p99_us']:.1f}, ratio "
         f"{out['jitter_ratio_to_baseline']:.1f} to max(bare loop, 1 µs))  work p50 "
@@ -512,7 +519,11 @@ def main(argv: list[str] | None = None) -> int:
         h = hog() if hogged else None
         try:
             # this VM kind's speed changes by 2-4x over an hour: measured before each case
-            base = {**bare_pacer(3.0), "python_loop_ms": python_loop_ms()}
+            base = {
+                **bare_pacer(3.0),
+                "python_loop_ms": python_loop_ms(),
+                "engine_tick_us": engine_tick_us(),
+            }
             runs = [
                 one_run(case, work / f"{case}-{i}", args.duration, RssWatch())
                 for i in range(args.runs)
