@@ -439,7 +439,7 @@ def engine_tick_us() -> float:
         t = time.perf_counter()
         run_inproc(cfg, trajectory)
         best = min(best, time.perf_counter() - t)
-    return 1e6 * best / round(cfg.run.duration_s / cfg.run.dt_s)
+    return 1e6 * best / cfg.run.n_ticks
 
 
 def _proc_table() -> dict[int, tuple[int, int, int, int, str]]:

@@ -221,14 +221,15 @@ class _LatencyLog:
     A relay runs for as long as a session does: keeping every sample (8 B a message, both
     directions at 1 kHz) grew it by ~10 MB per 10 minutes."""
 
-    __slots__ = ("_block", "_fill", "_quantiles", "_ring", "count", "max_ns", "sum_ns")
+    __slots__ = ("_fold", "_folded", "_quantiles", "_ring", "count", "max_ns", "sum_ns")
 
     def __init__(self, keep: int = RECENT_LATENCIES) -> None:
         if keep < 1:
             raise ValueError(f"a latency log keeps at least one recent sample, not {keep}")
         self._ring = array("q", bytes(8 * keep))
-        self._block = array("q", bytes(8 * LATENCY_FOLD))  # samples not binned yet
-        self._fill = 0
+        # samples are binned from the ring this many at a time, before they are overwritten
+        self._fold = min(LATENCY_FOLD, keep)
+        self._folded = 0  # samples binned so far
         self._quantiles = Quantiles()
         self.count = 0
         self.sum_ns = 0
@@ -248,24 +249,25 @@ class _LatencyLog:
             return ring[end - n : end]
         return ring[len(ring) - (n - end) :] + ring[:end]
 
+    def _bin_recent(self) -> None:
+        """Bin the samples recorded since the last time (all still in the ring)."""
+        tail = self.count - self._folded
+        if tail:
+            self._quantiles.add(np.frombuffer(self.recent(tail), dtype=np.int64))
+            self._folded = self.count
+
     def percentiles_ns(self) -> tuple[float | None, float | None]:
         """p50 and p99 of every sample recorded."""
-        if self._fill:
-            self._quantiles.add(np.frombuffer(self._block, dtype=np.int64)[: self._fill])
-            self._fill = 0
+        self._bin_recent()
         p50, p99 = self._quantiles.percentiles((50, 99))
         return p50, p99
 
     def record(self, latency_ns: int) -> None:
         ring = self._ring
         ring[self.count % len(ring)] = latency_ns
-        block = self._block
-        block[self._fill] = latency_ns
-        self._fill += 1
-        if self._fill == len(block):
-            self._quantiles.add(np.frombuffer(block, dtype=np.int64))
-            self._fill = 0
         self.count += 1
+        if self.count - self._folded == self._fold:
+            self._bin_recent()
         self.sum_ns += latency_ns
         if latency_ns > self.max_ns:
             self.max_ns = latency_ns
