@@ -41,6 +41,8 @@ class ZenohOptions:
     low_latency: bool = True
     # multicast scouting (off: explicit endpoints only)
     multicast_scouting: bool = False
+    # Zenoh's shared-memory transport between processes of one host (off: see SHARED_MEMORY)
+    shared_memory: bool = False
     # extra config entries (path -> JSON5 value), e.g. from telerehab_runtime.security for TLS
     extra: tuple[tuple[str, str], ...] = ()
     # Zenoh config file applied before everything above (deployment: TLS, ACL, …)
@@ -74,6 +76,16 @@ def check_endpoint(text: str, what: str = "endpoint") -> str:
     return text
 
 
+# Zenoh 1.x, by default, puts every message over 3 kB between two processes of one host into
+# a 16 MB shared-memory pool. Nothing we send needs it (the largest, a telemetry batch, is
+# 4-30 kB at 100 Hz), and it costs: each process maps and populates its pool on its first
+# large message, 13-18 ms of CPU in the putting thread and as much in the relay's receiving
+# one, in SCHED_FIFO; the sites' senders then wait for a CPU and the slave saw one 41-104 ms
+# gap in the master's samples per run, its only one over 20 ms (off: 8-17 ms longest;
+# docs/BENCHMARKS.md, eighth session). Turned off for every session we open.
+SHARED_MEMORY = "transport/shared_memory/enabled"
+
+
 def zenoh_config(opts: ZenohOptions) -> zenoh.Config:
     """A zenoh.Config for these options."""
     conf = zenoh.Config.from_file(opts.config_file) if opts.config_file else zenoh.Config()
@@ -96,6 +108,7 @@ def zenoh_config(opts: ZenohOptions) -> zenoh.Config:
         if opts.low_latency:
             conf.insert_json5("transport/unicast/lowlatency", "true")
             conf.insert_json5("transport/unicast/qos/enabled", "false")
+        conf.insert_json5(SHARED_MEMORY, json.dumps(opts.shared_memory))
         for path, value in opts.extra:
             conf.insert_json5(path, value)
     except zenoh.ZError as exc:
