@@ -79,7 +79,7 @@ def check_endpoint(text: str, what: str = "endpoint") -> str:
 # Zenoh 1.x, by default, puts every message over 3 kB between two processes of one host into
 # a 16 MB shared-memory pool. Nothing we send needs it (the largest, a telemetry batch, is
 # 4-30 kB at 100 Hz), and it costs: each process maps and populates its pool on its first
-# large message, 13-18 ms of CPU in the putting thread and as much in the relay's receiving
+# large message, 11-18 ms of CPU in the putting thread and as much in the relay's receiving
 # one, in SCHED_FIFO; the sites' senders then wait for a CPU and the slave saw one 41-104 ms
 # gap in the master's samples per run, its only one over 20 ms (off: 8-17 ms longest;
 # docs/BENCHMARKS.md, eighth session). Turned off for every session we open.

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import queue
 import time
+from pathlib import Path
 
 import pytest
 
@@ -17,6 +18,8 @@ LARGE = 10_000
 # how long puts go on: Zenoh makes its pool lazily, on a thread of its own, and carries the
 # puts in it from then on (25 ms after the first put on this VM) [s]
 WINDOW_S = 1.5
+# where Zenoh's shared-memory segments live (POSIX shared memory)
+SEGMENTS = Path("/dev/shm/*.zenoh")
 
 
 def first_in_shared_memory(**options: bool) -> float | None:
@@ -24,6 +27,8 @@ def first_in_shared_memory(**options: bool) -> float | None:
     has arrived, for WINDOW_S: when the first arrived in a shared-memory buffer [s after the
     first put] (None: none did)."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
+    # Zenoh leaves its pool's segments behind (~18 MB of RAM in a tmpfs): ours are removed
+    segments_before = set(SEGMENTS.parent.glob(SEGMENTS.name))
     a = open_session(ZenohOptions(listen=(endpoint,), **options))
     b = open_session(ZenohOptions(connect=(endpoint,), **options))
     try:
@@ -45,10 +50,12 @@ def first_in_shared_memory(**options: bool) -> float | None:
     finally:
         b.close()
         a.close()
+        for path in set(SEGMENTS.parent.glob(SEGMENTS.name)) - segments_before:
+            path.unlink(missing_ok=True)
 
 
 def test_large_messages_do_not_travel_in_shared_memory() -> None:
-    # the shared-memory pool's first use costs each process 13-18 ms of CPU (transport.py)
+    # the shared-memory pool's first use costs each process 11-18 ms of CPU (transport.py)
     assert first_in_shared_memory() is None
 
 
