@@ -41,9 +41,10 @@ WATCHDOG_TICKS = round(SafetyConfig().watchdog_s / 1e-3)
 # after a hold the link caused, RUN again within this long of the link being fresh [ticks]
 RESUME_WITHIN = 300
 # after SIGCONT of a frozen relay or master, its samples fresh again at the slave within
-# this long [ms] (measured 24-75 ms on a slow VM: the master works off 400 queued samples
-# and catches up 400 ticks; a link that waited for a reconnection would take seconds)
-LINK_BACK_WITHIN = 150
+# this long [ms] (measured 24-75 ms on a slow VM, 156 ms once on one running this code 3x
+# slower: the relay works off 400 queued samples each way, ~0.14 ms each there, and the
+# master catches up 400 ticks; a link that waited for a reconnection would take seconds)
+LINK_BACK_WITHIN = 400
 # a fault injected once a site reported tick k: its last fresh sample is after k - this
 FAULT_MARGIN = 100
 # ticks after the reported tick within which a fault sent then has surely happened
