@@ -254,8 +254,14 @@ def test_realtime_run_paces_at_1_kHz_and_reports_timing(procs: Processes, tmp_pa
         assert 0.998 <= span_s <= 1.2, span_s
         missed = ticks.column("end_ns").to_numpy() > ticks.column("deadline_ns").to_numpy() + 1e6
         assert timing["deadline_misses"] == int(missed.sum())
-    slave = site_table(tmp_path, "slave")
-    assert (slave["master_seq"] >= 0).mean() > 0.95  # the master's samples flow
+    # the master's samples flow: the first within the first half of the run (101 ms after
+    # tick 0 seen on a slow VM), then a new one in most ticks (a link that stopped after its
+    # first samples would give a handful)
+    slave_seq = site_table(tmp_path, "slave")["master_seq"]
+    got = np.flatnonzero(slave_seq >= 0)
+    assert got.size and got[0] < 500, f"first master sample at tick {got[:1]}"
+    seq = slave_seq[got[0] :]
+    assert np.unique(seq).size > 0.5 * seq.size, f"{np.unique(seq).size} samples in {seq.size}"
 
 
 def test_direct_lockstep_without_relay_is_bit_identical(procs: Processes, tmp_path: Path) -> None:
