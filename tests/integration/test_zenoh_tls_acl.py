@@ -24,6 +24,7 @@ from telerehab_runtime.security import (
     generate_leaf,
     tls_settings,
 )
+from telerehab_runtime.transport import SHARED_MEMORY
 from tests.support import free_port
 
 # multiprocess runs of a few seconds each
@@ -80,6 +81,8 @@ def peer_config(
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    # as in our processes (a session with it on leaves segments in /dev/shm behind)
+    conf.insert_json5(SHARED_MEMORY, "false")
     return apply_settings(conf, extra or {})
 
 
