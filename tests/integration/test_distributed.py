@@ -261,7 +261,8 @@ def test_realtime_run_paces_at_1_kHz_and_reports_timing(procs: Processes, tmp_pa
     got = np.flatnonzero(slave_seq >= 0)
     assert got.size and got[0] < 500, f"first master sample at tick {got[:1]}"
     seq = slave_seq[got[0] :]
-    assert np.unique(seq).size > 0.5 * seq.size, f"{np.unique(seq).size} samples in {seq.size}"
+    samples = np.unique(seq).size
+    assert samples > 0.5 * seq.size, f"{samples} samples in {seq.size}"
 
 
 def test_direct_lockstep_without_relay_is_bit_identical(procs: Processes, tmp_path: Path) -> None:

@@ -18,8 +18,8 @@ LARGE = 10_000
 # how long puts go on: Zenoh makes its pool lazily, on a thread of its own, and carries the
 # puts in it from then on (25 ms after the first put on this VM) [s]
 WINDOW_S = 1.5
-# where Zenoh's shared-memory segments live (POSIX shared memory)
-SEGMENTS = Path("/dev/shm/*.zenoh")
+# where Zenoh's shared-memory segments live (POSIX shared memory: <name>.zenoh files)
+SHM_DIR = Path("/dev/shm")
 
 
 def first_in_shared_memory(**options: bool) -> float | None:
@@ -28,7 +28,7 @@ def first_in_shared_memory(**options: bool) -> float | None:
     first put] (None: none did)."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     # Zenoh leaves its pool's segments behind (~18 MB of RAM in a tmpfs): ours are removed
-    segments_before = set(SEGMENTS.parent.glob(SEGMENTS.name))
+    segments_before = set(SHM_DIR.glob("*.zenoh"))
     a = open_session(ZenohOptions(listen=(endpoint,), **options))
     b = open_session(ZenohOptions(connect=(endpoint,), **options))
     try:
@@ -50,7 +50,7 @@ def first_in_shared_memory(**options: bool) -> float | None:
     finally:
         b.close()
         a.close()
-        for path in set(SEGMENTS.parent.glob(SEGMENTS.name)) - segments_before:
+        for path in set(SHM_DIR.glob("*.zenoh")) - segments_before:
             path.unlink(missing_ok=True)
 
 
