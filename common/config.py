@@ -7,6 +7,7 @@ Pure: text and plain data in, a validated `Config` out. Files are read by the sh
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import difflib
 import json
@@ -635,7 +636,18 @@ def config_from_toml(
         csv_path = traj.get("csv_path")
         if isinstance(csv_path, str) and csv_path and not PurePath(csv_path).is_absolute():
             traj["csv_path"] = os.path.normpath(os.path.join(base_dir, csv_path))
-    return config_from_dict(_merge(data, parse_overrides(overrides)), read_file)
+    try:
+        return config_from_dict(_merge(data, parse_overrides(overrides)), read_file)
+    except ConfigError as exc:
+        if not text or source == "<config>":
+            raise
+        # the file's own mistake, or one of the overrides'? Name the file when it is its
+        try:
+            config_from_dict(copy.deepcopy(data), read_file)
+        except ConfigError as own:
+            if str(own) == str(exc):
+                raise ConfigError(f"config file '{source}': {exc}") from None
+        raise
 
 
 def replace_network(

@@ -39,10 +39,10 @@ def _cmd_config_show(args: argparse.Namespace) -> int:
 
 
 def _cmd_reproduce(args: argparse.Namespace) -> int:
-    from telerehab.reproduce import reproduce
+    from telerehab.reproduce import failed_checks, reproduce
 
     cfg = resolve_config(args)
-    reproduce(
+    metrics = reproduce(
         cfg,
         Path(args.out),
         transport=args.transport,
@@ -52,7 +52,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
         key_file=args.key_file,
         rerun=args.rerun,
     )
-    return 0
+    return 1 if failed_checks(metrics) else 0
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
@@ -114,7 +114,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
             print(f"network {d}: {getattr(cfg.network, d)}", flush=True)
     metrics = launch_run(cfg, opts, {"command": "run", "launched_mono_ns": STARTED_MONO_NS})
     # (imported only now: what a run's start-up does not need is not in its way)
-    from telerehab.reproduce import make_console, print_control, print_network
+    from telerehab.console import make_console
+    from telerehab.reproduce import print_control, print_network
 
     console = make_console()
     print_control(metrics, console)
@@ -124,7 +125,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     miss = timing.get("deadline_miss_rate")
     tick0 = timing.get("tick0_after_launch_s")
     console.print(
-        f"wall {timing['wall_s']:.2f} s"
+        f"the processes ran {timing['wall_s']:.2f} s (start-up and the recording's end "
+        "included)"
         + (f", tick 0 {tick0:.2f} s after the start" if tick0 is not None else "")
         + (f", deadline misses {100 * miss:.3f} %" if miss is not None else "")
         + f"; results in {args.out}/"
@@ -264,7 +266,7 @@ def _cmd_netem_set(args: argparse.Namespace) -> int:
 
 def _cmd_netem_stats(args: argparse.Namespace) -> int:
     from common.protocol import Keys
-    from telerehab.reproduce import make_console
+    from telerehab.console import make_console
 
     key = Keys(args.session).netem_stats
     operator = _operator(args)
@@ -335,8 +337,9 @@ def _cmd_router(args: argparse.Namespace) -> int:
 
 
 def _cmd_merge(args: argparse.Namespace) -> int:
+    from telerehab.console import make_console
     from telerehab.merge import merge_run
-    from telerehab.reproduce import make_console, print_control, print_network
+    from telerehab.reproduce import print_control, print_network
 
     out = Path(args.dir)
     if not (out / "master").is_dir() or not (out / "slave").is_dir():
@@ -350,7 +353,8 @@ def _cmd_merge(args: argparse.Namespace) -> int:
     console = make_console()
     print_control(metrics, console)
     print_network(metrics, console)
-    console.print(f"results in {out}/: metrics.json, traces.parquet, config.toml, figures/")
+    files = "metrics.json, traces.parquet, config.toml" + ("" if args.no_figures else ", figures/")
+    console.print(f"results in {out}/: {files}")
     return 0
 
 
@@ -432,7 +436,13 @@ def _add_rerun_arg(p: argparse.ArgumentParser) -> None:
 
 def _add_endpoint_args(p: argparse.ArgumentParser) -> None:
     add_session_args(p, "the relay's Zenoh endpoint, e.g. tcp/127.0.0.1:7447")
-    p.add_argument("--timeout", type=float, default=5.0, metavar="S", help="(default: %(default)s)")
+    p.add_argument(
+        "--timeout",
+        type=float,
+        default=10.0,
+        metavar="S",
+        help="how long to wait for the relay to connect and answer [s] (default: %(default)s)",
+    )
     p.add_argument(
         "--key-file",
         metavar="FILE",
@@ -474,7 +484,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="the paper's zero-delay experiment: figures 3-11, metrics, traces",
         description="Run the paper's zero-delay experiment through the distributed stack "
         "(master, relay and slave as three processes over Zenoh, in lockstep) and write "
-        "metrics.json, traces.parquet and figures/fig03..fig11 into --out.",
+        "metrics.json, traces.parquet and figures/fig03..fig11 into --out. Exit code 0 when "
+        "every SPEC §5 check passes, 1 when one fails.",
     )
     add_config_args(p)
     p.add_argument(
@@ -548,9 +559,20 @@ def build_parser() -> argparse.ArgumentParser:
         "and summary.md. See examples/sweep_*.toml.",
     )
     p.add_argument("file", help="sweep file (TOML)")
-    p.add_argument("--out", default="out/sweep", metavar="DIR", help="(default: %(default)s)")
+    p.add_argument(
+        "--out",
+        default="out/sweep",
+        metavar="DIR",
+        help="output folder; a sweep run again into it resumes (default: %(default)s)",
+    )
     p.add_argument("--config", metavar="FILE", help="base config file under the sweep's base")
-    p.add_argument("--transport", choices=("inproc", "zenoh"), default="inproc")
+    p.add_argument(
+        "--transport",
+        choices=("inproc", "zenoh"),
+        default="inproc",
+        help="inproc: each run in one process (default); zenoh: each run as three processes "
+        "over Zenoh in lockstep (the same rows, slower)",
+    )
     p.add_argument("--jobs", type=int, metavar="N", help="parallel runs (default: all cores)")
     p.add_argument(
         "--scheduler",
@@ -589,6 +611,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser(
         "router",
         help="a bare Zenoh router (embedded, no zenohd needed) for sites and relays to meet at",
+        description="Run a Zenoh router in this process (no zenohd to install): sites, relays "
+        "and viewers on other hosts connect to it (-e) instead of to each other, e.g. when "
+        "only one host can accept connections. It forwards, stores nothing and runs until "
+        "Ctrl-C or --duration.",
+        epilog="Example: telerehab router -l tcp/0.0.0.0:7447  (then -e tcp/HOST:7447 everywhere)",
     )
     p.add_argument(
         "-l",

@@ -45,6 +45,11 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+# the viewer bridge's RUST_LOG when the user sets none: warnings, but not the file sink's
+# one about the footer it leaves out on purpose
+RERUN_LOG_FILTER = "warn,re_log_encoding::rrd::file_sink=error"
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class LaunchOptions:
     """What `telerehab run` starts and where its outputs go."""
@@ -156,6 +161,11 @@ class Launch:
         """A child's environment: the relay never sees the session key, only its relay key
         (derived here); the sites read $TELEREHAB_KEY as the user set it."""
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        if role == VIZ:
+            # Rerun's own log lines go to viz.log: no colour codes, and not the warning that
+            # the file has no footer, which is by design (docs/RERUN.md)
+            env.setdefault("NO_COLOR", "1")
+            env.setdefault("RUST_LOG", RERUN_LOG_FILTER)
         if role == "netem":
             env.pop("TELEREHAB_KEY", None)
             env.pop(RELAY_ENV_VAR, None)
@@ -435,6 +445,15 @@ def launch_run(
         watcher_stop.set()
         launch.stop()
     wall_s = time.perf_counter() - started
+    if opts.show_status:
+        # what follows takes seconds (tens with figures, on a slow machine): say so
+        print(
+            "telerehab: the processes ended; merging their outputs"
+            + (", drawing the figures" if opts.figures else "")
+            + " ...",
+            file=sys.stderr,
+            flush=True,
+        )
     recording = launch.finish_recording()
     info = {
         "transport": "zenoh",

@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-import os
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -15,23 +15,11 @@ from rich.table import Table
 
 from common.config import Config
 from common.metrics import spec_checks
+from telerehab.console import make_console
 from telerehab.engine import run_inproc
 from telerehab.results import write_outputs
 
 log = logging.getLogger(__name__)
-
-# console width for tables written to a pipe or a log [characters]: rich would use 80 and cut
-# cells ("directi…"); a table is only as wide as its content, so a wide limit costs nothing
-PIPE_WIDTH = 200
-
-
-def make_console() -> Console:
-    """The console the tables print to: a terminal's own width; anything else (a pipe, a
-    log file) PIPE_WIDTH, unless $COLUMNS says otherwise."""
-    term = Console()
-    if term.is_terminal or "COLUMNS" in os.environ:
-        return term
-    return Console(width=PIPE_WIDTH)
 
 
 def rbf_off_ablation(cfg: Config, with_rbf: dict[str, Any]) -> dict[str, Any]:
@@ -88,9 +76,16 @@ def print_control(metrics: dict[str, Any], console: Console) -> None:
         # a unit in brackets is text, not rich markup ("[kg]" would vanish as a style tag)
         table.add_row(escape(label), value)
 
-    half = metrics["config"]["run"]["duration_s"] / 2
+    run_cfg = metrics["config"]["run"]
+    half = run_cfg["duration_s"] / 2
+    window = f"t >= T/2 = {half:g} s"
+    master_ticks = (metrics.get("timing", {}).get("sites", {}).get("master") or {}).get("ticks")
+    if metrics.get("run", {}).get("interrupted") and master_ticks:
+        end = master_ticks * run_cfg["dt_s"]
+        if end < run_cfg["duration_s"]:
+            window = f"{half:g} s <= t < {end:g} s (stopped)"
     row(
-        "master tracking RMS, t >= T/2 [rad]",
+        f"master tracking RMS, {window} [rad]",
         pair(m["tracking_rms_tail_rad"], ".2e", f"n/a (run shorter than T/2 = {half:g} s)"),
     )
     row("peak contact force [N]", f"{s['peak_contact_force_norm_N']:.1f}")
@@ -110,17 +105,21 @@ def print_control(metrics: dict[str, Any], console: Console) -> None:
 
 
 def print_network(metrics: dict[str, Any], console: Console) -> None:
-    """Per direction: sent, delivered, dropped, rejected, latency."""
-    table = Table(title="network")
+    """Per direction: sent, delivered, not received (and dropped), rejected, latency."""
+    table = Table(
+        title="network",
+        caption="not received = sent - delivered: dropped by the relay's netem, in flight at "
+        "the end, or sent after the receiver stopped; stale: arrived behind a newer sample",
+    )
     for col in (
-        "direction", "sent", "delivered", "dropped", "late/reordered", "other rejected",
-        "p50 ms", "p99 ms",
+        "direction", "sent", "delivered", "not received", "dropped", "stale (late/reordered)",
+        "other rejected", "p50 ms", "p99 ms",
     ):  # fmt: skip
         table.add_column(col, justify="right")
     for d in ("m2s", "s2m"):
         link = metrics["network"].get(d)
         if link is None:
-            table.add_row(d, "-", "-", "-", "-", "-", "-", "-")
+            table.add_row(d, *["-"] * 8)
             continue
         lat = link["latency_ms"]
         fmt = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
@@ -128,13 +127,19 @@ def print_network(metrics: dict[str, Any], console: Console) -> None:
             d,
             str(link["sent"]),
             str(link["delivered"]),
-            str(link["dropped"]),
+            str(link.get("not_received", link["sent"] - link["delivered"])),
+            "-" if link.get("dropped") is None else str(link["dropped"]),
             str(link["rejected"].get("stale", 0)),
             str(sum(v for k, v in link["rejected"].items() if k != "stale")),
             fmt(lat["p50"]),
             fmt(lat["p99"]),
         )
     console.print(table)
+
+
+def failed_checks(metrics: dict[str, Any]) -> list[str]:
+    """The SPEC §5 checks the run fails (those that do not apply are not counted)."""
+    return [what for what, _, ok in spec_checks(metrics) if ok is False]
 
 
 def print_summary(metrics: dict[str, Any], out_dir: Path, console: Console | None = None) -> None:
@@ -144,10 +149,19 @@ def print_summary(metrics: dict[str, Any], out_dir: Path, console: Console | Non
     table.add_column("check")
     table.add_column("measured", justify="right")
     table.add_column("", justify="center")
-    for what, measured, ok in spec_checks(metrics):
+    checks = spec_checks(metrics)
+    for what, measured, ok in checks:
         verdict = "-" if ok is None else "[green]pass[/]" if ok else "[red]FAIL[/]"
         table.add_row(what, measured, verdict)
     console.print(table)
+    failed = failed_checks(metrics)
+    if failed:
+        judged = sum(ok is not None for _, _, ok in checks)
+        console.print(
+            f"[red]{len(failed)} of {judged} checks FAIL[/] (exit code 1). They are the "
+            "paper's, for its default experiment: with --set or --config, a FAIL may be what "
+            "the change shows."
+        )
     run, timing = metrics["run"], metrics["timing"]
     zenoh = run.get("transport") == "zenoh"
     how = "three processes over Zenoh, lockstep" if zenoh else "in-process"
@@ -189,6 +203,8 @@ def reproduce(
             metrics["ablation"] = {"rbf_off": rbf_off_ablation(cfg, metrics["master"])}
         if rerun != "off":
             metrics["run"]["recording"] = str(save_inproc_recording(result, out_dir, rerun))
+        if figures:
+            print("telerehab: drawing the figures ...", file=sys.stderr, flush=True)
         write_outputs(out_dir, metrics, master, slave, figures=figures)
     else:
         from telerehab.launcher import LaunchOptions, launch_run
@@ -205,6 +221,8 @@ def reproduce(
         )
         metrics = launch_run(cfg, opts, info)
         if ablation:
+            print("telerehab: the RBF-off comparison run (in-process) ...", file=sys.stderr,
+                  flush=True)  # fmt: skip
             metrics["ablation"] = {"rbf_off": rbf_off_ablation(cfg, metrics["master"])}
             on_disk = read_metrics(out_dir)
             on_disk["ablation"] = metrics["ablation"]

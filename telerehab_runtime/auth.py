@@ -271,7 +271,11 @@ def relay_key_text(relay_key: bytes) -> str:
 
 
 def _create_private(path: str, text: str) -> None:
+    """Write a new key file, mode 600; missing parent folders are made, mode 700."""
     try:
+        parent = os.path.dirname(path)
+        if parent:
+            os.makedirs(parent, mode=0o700, exist_ok=True)
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
     except FileExistsError:
         raise ConfigError(f"key file {path!r} already exists; not overwriting it") from None

@@ -68,7 +68,12 @@ def add_config_args(p: argparse.ArgumentParser) -> None:
     """--config, --set, --duration, --seed."""
     p.add_argument("--config", metavar="FILE", help="TOML config file (defaults: the SPEC's)")
     add_set_arg(p)
-    p.add_argument("--duration", type=float, metavar="S", help="simulated duration [s]")
+    p.add_argument(
+        "--duration",
+        type=float,
+        metavar="S",
+        help="duration of the run [s] (simulated time; realtime: wall time too)",
+    )
     p.add_argument("--seed", type=int, metavar="N", help="seed of every random choice")
 
 
@@ -167,7 +172,7 @@ def add_run_args(p: argparse.ArgumentParser, *, site: bool) -> None:
             "--expect-viewer",
             action="store_true",
             help="a viewer bridge (telerehab viz) records this session: before leaving, wait "
-            "(at most 2 s) until it holds this site's last telemetry batch",
+            "(at most 5 s) until it holds this site's last telemetry batch",
         )
     p.add_argument(
         "--rt-priority",

@@ -39,7 +39,7 @@ import numpy as np
 import zenoh
 
 from common.config import Config, config_to_dict
-from common.errors import ProtocolError, TransportError
+from common.errors import ConfigError, ProtocolError, TransportError
 from common.protocol import (
     Grant,
     Inbox,
@@ -503,6 +503,13 @@ class Site:
                         f"{self.role}: the {self.peer}'s start did not come within {timeout_s:g} s"
                     ) from None
         start = decode(payload, Start)
+        dt_ns = self.cfg.run.dt_ns
+        if (start.dt_ns, start.n_ticks) != (dt_ns, n_ticks):
+            raise ConfigError(
+                f"{self.role}: the {self.peer} runs {start.n_ticks} ticks of "
+                f"{start.dt_ns / 1e6:g} ms, this {self.role} {n_ticks} of {dt_ns / 1e6:g} ms: "
+                "give both the same run.duration_s and run.dt_s (the same config file)"
+            )
         local = start.epoch_ns - offset
         now = time.monotonic_ns()
         if not now <= local <= now + 10 * lead_ns:
@@ -600,8 +607,14 @@ class Site:
         if files is not None:
             files.finish()
         metrics = self.site_metrics(completed, wall_s, error)
-        if files is not None and self.opts.out_dir is not None:
-            write_metrics(self.opts.out_dir / f"{self.role}.json", metrics)
+        out_dir = self.opts.out_dir if files is not None else None
+        if out_dir is not None:
+            write_metrics(out_dir / f"{self.role}.json", metrics)
+        log.info(
+            "%s: done, %d ticks (%s)%s",
+            self.role, self.core.k, "completed" if completed else error or "stopped early",
+            "" if out_dir is None else f"; outputs in {out_dir}/",
+        )  # fmt: skip
         return SiteReport(self.role, self.core.k, completed, metrics)
 
 

@@ -134,7 +134,8 @@ def open_session(opts: ZenohOptions) -> zenoh.Session:
         if "Unable to connect" in reason or "Timeout" in reason:
             hint = (
                 f" (nothing answered at {', '.join(opts.connect)} within "
-                f"{opts.connect_timeout_s:g} s: is the relay or the peer running?)"
+                f"{opts.connect_timeout_s:g} s: is the relay or the peer running? On a host "
+                "whose CPUs realtime loops keep busy, a longer timeout may be needed)"
             )
         elif "No peer specified" in reason:
             hint = " (give -l/--listen or -e/--connect endpoints)"

@@ -386,7 +386,7 @@ def bridge_from_args(
 ) -> Callable[[], dict[str, Any]]:
     """The bridge of a parsed `telerehab viz` command line."""
     from common.errors import ConfigError
-    from telerehab.viz.spec import parse_rerun_spec
+    from telerehab.viz.spec import no_display_reason, parse_rerun_spec
     from telerehab_runtime.options import resolve_config
 
     if not args.connect and not args.listen:
@@ -394,6 +394,11 @@ def bridge_from_args(
     spec = parse_rerun_spec(args.rerun)
     if not spec.enabled:
         raise ConfigError("viz: --rerun off records nothing; use spawn, connect, serve or save")
+    if spec.mode == "spawn" and (reason := no_display_reason()):
+        raise ConfigError(
+            f"viz: --rerun spawn: {reason}, so no viewer can open; use --rerun save=PATH.rrd, "
+            "or --rerun serve and connect a viewer from another host"
+        )
     cfg = resolve_config(args)
     bridge = Bridge(
         cfg,

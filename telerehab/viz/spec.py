@@ -8,6 +8,7 @@ import argparse
 import contextlib
 import os
 import re
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -23,6 +24,16 @@ VALID_FORMS = "off | spawn | connect | connect=URL | serve | serve=PORT | save=P
 # the viewer bridge runs at this niceness: on a host it shares with a site or the relay, a
 # viewer must never take a CPU from them (the loops run in SCHED_FIFO, their Zenoh threads not)
 VIZ_NICE = 10
+
+
+def no_display_reason(env: dict[str, str] | None = None, platform: str | None = None) -> str:
+    """Why a viewer spawned here could not show (Linux without $DISPLAY or $WAYLAND_DISPLAY:
+    a headless host, an ssh session without X forwarding), or "" when it could."""
+    env = os.environ if env is None else env
+    platform = sys.platform if platform is None else platform
+    if platform.startswith("linux") and not (env.get("DISPLAY") or env.get("WAYLAND_DISPLAY")):
+        return "no display here ($DISPLAY and $WAYLAND_DISPLAY unset)"
+    return ""
 
 
 def be_nice(pid: int = 0) -> None:

@@ -277,6 +277,8 @@ def test_direct_lockstep_without_relay_is_bit_identical(procs: Processes, tmp_pa
         *common_args("d", tmp_path, "slave"),
         "--duration",
         "1",
+        "--log-level",
+        "INFO",
     )
     slave.wait_ready()
     master = procs.start(
@@ -288,10 +290,31 @@ def test_direct_lockstep_without_relay_is_bit_identical(procs: Processes, tmp_pa
         *common_args("d", tmp_path, "master"),
         "--duration",
         "1",
+        "--log-level",
+        "INFO",
     )
     assert master.wait(60) == 0, master.output
     assert slave.wait(60) == 0, slave.output
+    # a program started by hand says where it ended and where its outputs are
+    for p, role in ((master, "master"), (slave, "slave")):
+        assert f"{role}: done, 1000 ticks (completed); outputs in {tmp_path / role}/" in p.output
     assert_same_as_inproc(tmp_path, ["run.duration_s=1.0"])
+
+
+def test_a_slave_refuses_a_start_of_another_length(procs: Processes, tmp_path: Path) -> None:
+    # two hosts with different config files: the master runs 1 s, the slave 2 s
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    args = ["--direct", "--rt-priority", "0"]
+    slave = procs.start("slave", "slave_site", "-l", endpoint, *args, "--duration", "2",
+                        *common_args("len", tmp_path, "slave", "realtime"))  # fmt: skip
+    slave.wait_ready()
+    master = procs.start("master", "master_site", "-e", endpoint, *args, "--duration", "1",
+                         *common_args("len", tmp_path, "master", "realtime"))  # fmt: skip
+    assert slave.wait(60) == 2, slave.output
+    assert "the master runs 1000 ticks of 1 ms, this slave 2000 of 1 ms" in slave.output
+    assert "the same config file" in slave.output
+    assert not (tmp_path / "slave" / "slave.parquet").exists()  # it never ticked
+    master.wait(60)
 
 
 @pytest.mark.parametrize(

@@ -90,6 +90,9 @@ def test_sigterm_ends_the_run_cleanly_with_every_output_readable(tmp_path: Path)
     master_ticks = json.loads((out / "master" / "master.json").read_text())["ticks"]
     assert merged.num_rows == max(slave["ticks"], master_ticks)
     assert SAFETY_STATES[int(merged.column("slave.safety").to_numpy()[-1])] == "STOPPED"
+    # the bridge's log is plain text, without Rerun's warning about the footer left out
+    viz_log = (out / "viz.log").read_text()
+    assert "\x1b[" not in viz_log and "write_footer" not in viz_log, viz_log
     c = counts(out / "run.rrd")
     for role in ("master", "slave"):
         report = json.loads((out / role / f"{role}.json").read_text())

@@ -28,6 +28,9 @@ from telerehab.sweep import parse_sweep, run_sweep
 from telerehab.sweep_cluster import ClusterRunner
 from tests.support import Process, free_port
 
+# Dask clusters in subprocesses: seconds each (not in the fast subset)
+pytestmark = pytest.mark.slow
+
 REPO = Path(__file__).resolve().parents[2]
 WALL_COLUMNS = ("wall_s",)
 

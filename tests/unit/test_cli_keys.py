@@ -72,6 +72,15 @@ def test_keygen_writes_the_session_key_and_its_relay_key(tmp_path: Path, capsys)
     assert read_relay_key_file(str(other)) == relay
 
 
+def test_keygen_makes_the_folder_of_its_keys_private(tmp_path: Path, capsys) -> None:
+    # the README's `telerehab keygen --out keys/session.key` in a fresh checkout
+    session = tmp_path / "keys" / "session.key"
+    assert main(["keygen", "--out", str(session)]) == 0
+    assert (session.parent / "relay.key").is_file()
+    assert stat.S_IMODE(os.stat(session.parent).st_mode) == 0o700
+    assert stat.S_IMODE(os.stat(session).st_mode) == 0o600
+
+
 def test_netem_commands_check_the_endpoint_and_the_key_file(tmp_path: Path, capsys) -> None:
     assert main(["netem", "set", "-e", "nowhere", "--m2s", "delay 1ms"]) == 2
     assert "is not PROTOCOL/ADDRESS" in one_error_line(capsys)

@@ -8,8 +8,9 @@ from typing import Any
 import pytest
 
 from telerehab import cli
+from telerehab.console import make_console
 from telerehab.engine import run_inproc
-from telerehab.reproduce import make_console, print_network
+from telerehab.reproduce import print_network
 from telerehab_runtime.files import load_config
 
 
@@ -50,7 +51,7 @@ def test_run_prints_each_direction_as_parsed_and_whole_tables(
     ]
     tables = capsys.readouterr().out
     assert "…" not in tables
-    assert "direction" in tables and "late/reordered" in tables and "1935.613" in tables
+    assert "direction" in tables and "stale (late/reordered)" in tables and "1935.613" in tables
     assert "[rad]" in tables and "[kg]" in tables  # units are text, not rich markup
 
 
@@ -62,7 +63,9 @@ def test_tables_to_a_pipe_use_a_wide_console(
     metrics = run_inproc(load_config(None, ["run.duration_s=0.05"])).metrics()
     print_network(metrics, console)
     header = next(line for line in capsys.readouterr().out.splitlines() if "direction" in line)
-    for column in ("sent", "delivered", "dropped", "late/reordered", "other rejected", "p99 ms"):
+    columns = ("sent", "delivered", "not received", "dropped", "stale (late/reordered)",
+               "other rejected", "p99 ms")  # fmt: skip
+    for column in columns:
         assert column in header
 
 
@@ -78,3 +81,52 @@ def test_version_is_looked_up_when_asked(capsys: pytest.CaptureFixture[str]) -> 
         cli.main(["--version"])
     assert done.value.code == 0
     assert capsys.readouterr().out.strip() == f"telerehab {version('telerehab')}"
+
+
+@pytest.mark.slow  # two in-process reproductions
+def test_reproduce_exits_1_when_a_check_fails(
+    tmp_path, capsys: pytest.CaptureFixture[str], no_columns: None
+) -> None:
+    base = ["reproduce", "--transport", "inproc", "--no-figures", "--no-ablation", "--rerun", "off"]
+    assert cli.main([*base, "--out", str(tmp_path / "default")]) == 0
+    assert "FAIL" not in capsys.readouterr().out
+    # without the RBF term the steady error is far above the paper's 1e-3 rad
+    off = ["--set", "master.rbf_enabled=false", "--out", str(tmp_path / "off")]
+    assert cli.main([*base, *off]) == 1
+    out = capsys.readouterr().out
+    assert "checks FAIL (exit code 1)" in out and "for its default experiment" in out
+
+
+@pytest.mark.parametrize("no_figures", [False, True])
+def test_merge_lists_the_figures_only_when_it_drew_them(
+    tmp_path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], no_figures
+) -> None:
+    import telerehab.merge
+    import telerehab.reproduce
+
+    for role in ("master", "slave"):
+        (tmp_path / role).mkdir()
+    drawn = []
+    monkeypatch.setattr(
+        telerehab.merge, "merge_run", lambda *a, figures, **k: drawn.append(figures) or {}
+    )
+    monkeypatch.setattr(telerehab.reproduce, "print_control", lambda *a: None)
+    monkeypatch.setattr(telerehab.reproduce, "print_network", lambda *a: None)
+    assert cli.main(["merge", str(tmp_path), *(["--no-figures"] if no_figures else [])]) == 0
+    assert drawn == [not no_figures]
+    assert ("figures/" in capsys.readouterr().out) is not no_figures
+
+
+def test_an_interrupted_run_names_the_window_of_its_tracking_rms(
+    capsys: pytest.CaptureFixture[str], no_columns: None
+) -> None:
+    from telerehab.reproduce import print_control
+
+    metrics = run_inproc(load_config(None, ["run.duration_s=0.4"])).metrics()
+    print_control(metrics, make_console())
+    assert "t >= T/2 = 0.2 s" in capsys.readouterr().out
+    # stopped by Ctrl-C after 300 of its 400 ticks
+    metrics["run"]["interrupted"] = True
+    metrics.setdefault("timing", {}).setdefault("sites", {})["master"] = {"ticks": 300}
+    print_control(metrics, make_console())
+    assert "0.2 s <= t < 0.3 s (stopped)" in capsys.readouterr().out

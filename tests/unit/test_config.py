@@ -113,3 +113,17 @@ def test_cli_bad_config_is_one_line_without_traceback() -> None:
     assert out.returncode == 2
     assert "Traceback" not in out.stderr
     assert out.stderr.strip().startswith("telerehab: error: unknown config key 'slave.lambda'")
+
+
+def test_a_config_file_error_names_the_file_an_override_error_does_not(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[master]\ngama = 1\n", encoding="utf-8")
+    with pytest.raises(
+        ConfigError, match=r"^config file '.*bad\.toml': unknown config key 'master\.gama'"
+    ):
+        load_config(bad)
+    good = tmp_path / "good.toml"
+    good.write_text("[master]\ngamma = 0.5\n", encoding="utf-8")
+    with pytest.raises(ConfigError, match=r"^unknown config key 'master\.gama'") as caught:
+        load_config(good, ["master.gama=1"])
+    assert "good.toml" not in str(caught.value)

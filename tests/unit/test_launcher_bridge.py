@@ -51,3 +51,16 @@ def test_a_bridge_deaf_to_sigterm_is_killed_and_the_run_ends(
         for p in run.procs.values():
             p.popen.kill()
             p.popen.wait()
+
+
+def test_the_bridge_logs_plain_text_unless_told_otherwise(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.delenv("NO_COLOR", raising=False)
+    monkeypatch.delenv("RUST_LOG", raising=False)
+    launch = Launch(Config(), LaunchOptions(out_dir=tmp_path))
+    env = launch.child_env(VIZ)
+    assert env["NO_COLOR"] == "1" and env["RUST_LOG"] == launcher.RERUN_LOG_FILTER
+    assert "RUST_LOG" not in launch.child_env("master")
+    monkeypatch.setenv("RUST_LOG", "debug")  # the user's choice wins
+    assert launch.child_env(VIZ)["RUST_LOG"] == "debug"

@@ -464,3 +464,38 @@ def test_signal_leaves_a_complete_readable_file(tmp_path: Path, how: str) -> Non
         timeout=CLI_TIMEOUT_S,
     )
     assert done.returncode == 0, done.stderr
+
+
+def test_no_display_reason_names_the_headless_case() -> None:
+    from telerehab.viz.spec import no_display_reason
+
+    assert "DISPLAY" in no_display_reason({}, "linux")
+    assert no_display_reason({"DISPLAY": ":0"}, "linux") == ""
+    assert no_display_reason({"WAYLAND_DISPLAY": "wayland-0"}, "linux") == ""
+    assert no_display_reason({}, "darwin") == ""  # macOS and Windows need no $DISPLAY
+
+
+def test_spawn_without_a_display_saves_the_run_instead(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    from telerehab.viz.after_run import rerun_spec_for
+
+    monkeypatch.setattr(sys, "platform", "linux")
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    spec = rerun_spec_for("spawn", tmp_path)
+    assert spec == RerunSpec(mode="save", path=tmp_path / "run.rrd")
+    assert "no viewer can open" in caplog.text and str(tmp_path / "run.rrd") in caplog.text
+    monkeypatch.setenv("DISPLAY", ":0")
+    assert rerun_spec_for("spawn", tmp_path) == RerunSpec(mode="spawn")
+
+
+def test_viz_refuses_spawn_without_a_display(monkeypatch: pytest.MonkeyPatch, capsys) -> None:
+    from telerehab import cli
+
+    monkeypatch.setattr(sys, "platform", "linux")
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    assert cli.main(["viz", "-e", "tcp/127.0.0.1:1", "--rerun", "spawn"]) == 2
+    err = capsys.readouterr().err
+    assert "no viewer can open" in err and "save=PATH.rrd" in err
