@@ -321,8 +321,11 @@ def _fig03_overview(tr: _Traces, H_true: tuple[float, float], suffix: str) -> Fi
     # phase portraits: the ideal is a closed orbit, the actual state is pulled onto it
     for row, j in enumerate(JOINTS):
         ax = fig.add_subplot(grid[row, 2])
-        ax.plot(*_phase(tr, f"master.qd{j}_rad", f"master.dqd{j}_radps"), **IDEAL)
-        ax.plot(*_phase(tr, f"master.q{j}_rad", f"master.dq{j}_radps"), **ACTUAL)
+        # in the joint's own styles, as the legend shows them
+        ideal_style = IDEAL | (second[0] if j == 2 else {})
+        actual_style = ACTUAL | (second[1] if j == 2 else {})
+        ax.plot(*_phase(tr, f"master.qd{j}_rad", f"master.dqd{j}_radps"), **ideal_style)
+        ax.plot(*_phase(tr, f"master.q{j}_rad", f"master.dq{j}_radps"), **actual_style)
         ax.plot(tr[f"master.q{j}_rad"][0], tr[f"master.dq{j}_radps"][0], "ko", markersize=3)
         ax.set_xlabel(rf"$q_{j}$ [rad]")
         ax.set_ylabel(rf"$\dot q_{j}$ [rad/s]")
@@ -430,7 +433,11 @@ def _fig06_errors(tr: _Traces, H_true: tuple[float, float], suffix: str) -> Figu
             ax.set_title(f"{stats} {unit}", fontsize=8)
         # log scale shows the steady error next to the transient it is 10-1000x below
         _plot(ax_log, t, np.abs(e), ERROR, label=rf"$|e_{j}|$ [rad]")
-        _plot(ax_log, t, np.abs(de), ERROR | {"color": "0.6"}, label=rf"$|\dot e_{j}|$ [rad/s]")
+        # grey below black: the |e| spikes stay visible where the two overlap
+        _plot(
+            ax_log, t, np.abs(de), ERROR | {"color": "0.6", "zorder": 1},
+            label=rf"$|\dot e_{j}|$ [rad/s]",
+        )  # fmt: skip
         ax_log.set_yscale("log")
         _log_limits(ax_log, np.abs(np.concatenate([e, de])), np.concatenate([steady, steady]))
         ax_log.set_ylabel("|error| (log)")
