@@ -106,6 +106,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
     )
     if args.direct and not (cfg.network.m2s.is_perfect and cfg.network.s2m.is_perfect):
         raise ConfigError("--direct runs without the relay: drop --m2s/--s2m (or network.*)")
+    if args.rerun != "save":  # a typo is refused before anything is printed or started
+        from telerehab.viz.spec import parse_rerun_spec
+
+        parse_rerun_spec(args.rerun)
     # what the relay will do, as parsed: 'delay 50' would have been refused above
     if args.direct:
         print("network: direct, no relay", flush=True)

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import IO, Any, Literal
 
 from common.config import Config, config_to_toml
-from common.errors import TelerehabError, TransportError
+from common.errors import ConfigError, TelerehabError, TransportError
 from common.protocol import Keys
 from telerehab.viz.spec import be_nice
 from telerehab_runtime.auth import RELAY_ENV_VAR, derive_relay_key, load_key, relay_key_text
@@ -188,7 +188,12 @@ class Launch:
     def start(self) -> None:
         """Start every process in one process group and wait for each readiness line."""
         o = self.opts
-        o.out_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            o.out_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ConfigError(
+                f"--out {o.out_dir}: cannot make the folder: {exc.strerror}"
+            ) from None
         self.clear_outputs()
         (o.out_dir / "config.toml").write_text(config_to_toml(self.cfg), encoding="utf-8")
         # all at once: the connecting processes keep trying (up to --peer-timeout) until the

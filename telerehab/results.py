@@ -11,6 +11,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from common.errors import ConfigError
 from common.traces import merge_site_tables
 from telerehab_runtime.files import write_metrics
 
@@ -30,7 +31,10 @@ def write_outputs(
     figures: bool = True,
 ) -> dict[str, Any]:
     """Write metrics.json, the merged traces.parquet and (optionally) Figures 3-11."""
-    out_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"--out {out_dir}: cannot make the folder: {exc.strerror}") from None
     from common.config import config_from_dict, config_to_toml
     from telerehab_runtime.files import read_text
 

@@ -130,3 +130,27 @@ def test_an_interrupted_run_names_the_window_of_its_tracking_rms(
     metrics.setdefault("timing", {}).setdefault("sites", {})["master"] = {"ticks": 300}
     print_control(metrics, make_console())
     assert "0.2 s <= t < 0.3 s (stopped)" in capsys.readouterr().out
+
+
+def test_a_bad_rerun_spec_is_refused_before_anything_is_printed(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    assert cli.main(["run", "--rerun", "bogus", "--m2s", "delay 5ms"]) == 2
+    out = capsys.readouterr()
+    assert out.out == "" and "--rerun 'bogus'" in out.err
+
+
+@pytest.mark.parametrize("command", ["run", "reproduce"])
+def test_an_out_folder_that_cannot_be_made_is_named_as_out(
+    tmp_path, capsys: pytest.CaptureFixture[str], command: str
+) -> None:
+    (tmp_path / "a-file").write_text("", encoding="utf-8")
+    out = tmp_path / "a-file" / "run"
+    extra = (
+        ["--transport", "inproc", "--no-figures", "--no-ablation"] if command == "reproduce" else []
+    )
+    args = [command, *extra, "--out", str(out), "--duration", "0.05", "--rerun", "off", "--quiet"]
+    if command == "reproduce":
+        args.remove("--quiet")
+    assert cli.main(args) == 2
+    assert f"--out {out}: cannot make the folder" in capsys.readouterr().err
