@@ -16,11 +16,13 @@ Keys are config keys (`section.key`), `seed`, or the network shorthands `network
 `network.jitter_ms`, `network.distribution`, `network.loss_percent`,
 `network.loss_model` ("random" or "gemodel", whose bad state then holds 1/r = 1/(30 %) ≈ 3
 messages), which build the same tc netem words for both directions (`network.m2s` /
-`network.s2m` may also be given whole).
+`network.s2m` may also be given whole). `seed` and the shorthands belong in the grid and the
+runs; `base` takes config keys only.
 
 Each finished run is appended to `rows.jsonl` at once, so Ctrl-C keeps what finished and
-running the same sweep again skips it. At the end `results.csv`, `results.parquet`, plots and
-`summary.md` are written from every finished row.
+running the same sweep again skips it; rows of another sweep (an edited grid or base) in the
+same folder are ignored, with one warning. At the end `results.csv`, `results.parquet`, plots and
+`summary.md` are written from this sweep's finished rows. docs/SWEEPS.md is the user's guide.
 
 The rows run in a local process pool by default, or on an existing Dask distributed cluster
 with `scheduler="tcp://HOST:8786"` (`telerehab sweep --scheduler`; `telerehab.sweep_cluster`,
@@ -30,6 +32,7 @@ docs/CLUSTER.md): the same rows, bit for bit, and only this process writes the f
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import hashlib
 import itertools
 import json
@@ -38,13 +41,15 @@ import math
 import os
 import time
 import tomllib
+import typing
 from collections.abc import Iterable
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from pathlib import Path
 from typing import Any
 
-from common.config import Config, config_from_dict, config_to_dict, parse_overrides
+from common.config import Config, config_from_dict, config_to_dict, config_to_toml, parse_overrides
 from common.errors import ConfigError
+from common.netem_spec import NetemSpec
 from telerehab_runtime.files import load_config, read_text
 
 log = logging.getLogger(__name__)
@@ -56,29 +61,103 @@ SHORTHANDS = (
     "network.loss_percent",
     "network.loss_model",
 )
+# what a sweep's grid and runs take besides config keys (`seed` is run.seed)
+SWEEP_KEYS = ("seed", *SHORTHANDS)
 ROWS_FILE = "rows.jsonl"
+
+
+def _config_keys(cls: type = Config, prefix: str = "") -> dict[str, list[str]]:
+    """Each table of the config (\"\" for the top) and the names it holds, dotted from the top."""
+    names: list[str] = []
+    out: dict[str, list[str]] = {prefix.rstrip("."): names}
+    for name, tp in typing.get_type_hints(cls).items():
+        names.append(name)
+        if dataclasses.is_dataclass(tp) and tp is not NetemSpec:
+            out.update(_config_keys(tp, f"{prefix}{name}."))
+    return out
+
+
+CONFIG_TABLES = _config_keys()
+
+
+def _is_config_key(key: str) -> bool:
+    table, _, name = key.rpartition(".")
+    return name in CONFIG_TABLES.get(table, ())
+
+
+def _unknown_key(key: str, where: str) -> ConfigError:
+    """An unknown sweep key: the closest key it may mean, the valid ones here, the shorthands."""
+    table = key.rpartition(".")[0]
+    while table not in CONFIG_TABLES:  # the deepest table of the key that exists
+        table = table.rpartition(".")[0]
+    prefix = f"{table}." if table else ""
+    here = [prefix + name for name in CONFIG_TABLES[table]] + list(SWEEP_KEYS)
+    every = [f"{t}.{n}" if t else n for t, names in CONFIG_TABLES.items() for n in names]
+    close = difflib.get_close_matches(key, here, n=1) or difflib.get_close_matches(
+        key, every + list(SWEEP_KEYS), n=1
+    )
+    hint = f" (did you mean '{close[0]}'?)" if close else ""
+    return ConfigError(
+        f"{where}: unknown config key '{key}'{hint}; valid keys here: "
+        f"{', '.join(CONFIG_TABLES[table])}; sweep shorthands: {', '.join(SWEEP_KEYS)}"
+    )
+
+
+def _flatten(table: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Nested tables as dotted keys: TOML reads `network.delay_ms = 1` as a table `network`,
+    the same key as the quoted `"network.delay_ms" = 1`."""
+    out: dict[str, Any] = {}
+    for key, value in table.items():
+        if isinstance(value, dict):
+            out.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            out[prefix + key] = value
+    return out
+
+
+def _check_keys(keys: Iterable[str], where: str, shorthands: bool = True) -> None:
+    for key in keys:
+        if key in SWEEP_KEYS and not shorthands:
+            raise ConfigError(
+                f"{where}: '{key}' is a sweep shorthand, which sweep.base does not take: put it "
+                "in sweep.grid (a list of one value is fine) or in each [[sweep.runs]], or in "
+                "base give the config key itself (run.seed; network.m2s and network.s2m as "
+                'tc netem words, e.g. "delay 50ms")'
+            )
+        if not (_is_config_key(key) or key in SWEEP_KEYS):
+            raise _unknown_key(key, where)
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
 class Condition:
-    """One run of a sweep: its settings (as written in the sweep file) and its id."""
+    """One run of a sweep: its settings (as written in the sweep file), the hash of the base
+    config they apply to, and its id (of both: a row computed on another base is not this
+    run's, so an edited sweep.base or --config runs again instead of resuming)."""
 
     settings: tuple[tuple[str, Any], ...]
+    base_hash: str = ""
 
     @property
     def id(self) -> str:
         text = json.dumps(dict(self.settings), sort_keys=True, default=str)
-        return hashlib.sha1(text.encode()).hexdigest()[:12]
+        return hashlib.sha1((text + self.base_hash).encode()).hexdigest()[:12]
 
     def as_dict(self) -> dict[str, Any]:
         return dict(self.settings)
 
 
+def _number(settings: dict[str, Any], key: str) -> float:
+    value = settings.get(key, 0)
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise ConfigError(f"{key} must be a number, got {value!r}")
+    return float(value)
+
+
 def netem_words(settings: dict[str, Any]) -> str:
     """tc netem words for one direction from the network shorthands."""
     words = []
-    delay = float(settings.get("network.delay_ms", 0) or 0)
-    jitter = float(settings.get("network.jitter_ms", 0) or 0)
+    delay = _number(settings, "network.delay_ms")
+    jitter = _number(settings, "network.jitter_ms")
     if delay or jitter:
         words.append(f"delay {delay:g}ms")
         if jitter:
@@ -86,12 +165,21 @@ def netem_words(settings: dict[str, Any]) -> str:
             dist = settings.get("network.distribution")
             if dist:
                 words.append(f"distribution {dist}")
-    loss = float(settings.get("network.loss_percent", 0) or 0)
+    loss = _number(settings, "network.loss_percent")
+    if not 0 <= loss <= 100:
+        raise ConfigError(f"network.loss_percent must be within 0..100, got {loss:g}")
     if loss:
         model = settings.get("network.loss_model", "random")
         if model == "gemodel":
             # bursts: p chosen so the chain's mean loss is `loss` with r = 30 % (mean burst ~3)
             r = 30.0
+            most = 100.0 * 100.0 / (100.0 + r)  # where p reaches 100 %
+            if loss > most:
+                raise ConfigError(
+                    f"network.loss_percent with network.loss_model 'gemodel' must be at most "
+                    f"{most:.3g} (bursts of 1/r = 1/(30 %) messages), got {loss:g}; "
+                    "use loss_model 'random' for more"
+                )
             p = r * loss / (100.0 - loss)
             words.append(f"loss gemodel {p:g}% {r:g}%")
         elif model == "random":
@@ -160,28 +248,38 @@ def parse_sweep(text: str, source: str = "<sweep>", config_path: str | None = No
     base_over = sweep.get("base", {})
     if not isinstance(base_over, dict):
         raise ConfigError(f"{source}: sweep.base must be a table of config keys")
+    base_over = _flatten(base_over)
+    _check_keys(base_over, f"{source}: sweep.base", shorthands=False)
     base = load_config(
         config_path,
         [f"{k}={json.dumps(v) if isinstance(v, str) else _toml(v)}" for k, v in base_over.items()],
     )
+    base_hash = hashlib.sha1(config_to_toml(base).encode()).hexdigest()[:12]
     conditions: list[Condition] = []
     grid = sweep.get("grid", {})
     if not isinstance(grid, dict):
         raise ConfigError(f"{source}: sweep.grid must be a table of lists")
+    grid = _flatten(grid)
+    _check_keys(grid, f"{source}: sweep.grid")
     if grid:
         keys = list(grid)
         for key in keys:
             if not isinstance(grid[key], list) or not grid[key]:
                 raise ConfigError(f"{source}: sweep.grid.{key} must be a non-empty list")
         for values in itertools.product(*(grid[k] for k in keys)):
-            conditions.append(Condition(tuple(zip(keys, values, strict=True))))
+            conditions.append(Condition(tuple(zip(keys, values, strict=True)), base_hash))
     for i, run in enumerate(sweep.get("runs", [])):
         if not isinstance(run, dict):
             raise ConfigError(f"{source}: sweep.runs[{i}] must be a table")
-        conditions.append(Condition(tuple(run.items())))
+        run = _flatten(run)
+        _check_keys(run, f"{source}: sweep.runs[{i}]")
+        conditions.append(Condition(tuple(run.items()), base_hash))
     if not conditions:
         raise ConfigError(f"{source}: no runs: give sweep.grid and/or [[sweep.runs]]")
-    unique = list(dict.fromkeys(conditions))
+    by_id: dict[str, Condition] = {}
+    for cond in conditions:  # the same settings in another key order are the same run
+        by_id.setdefault(cond.id, cond)
+    unique = list(by_id.values())
     for cond in unique:  # fail before running anything
         condition_config(base, cond)
     return SweepSpec(str(sweep.get("name", Path(source).stem)), base, tuple(unique))
@@ -312,7 +410,17 @@ def run_sweep(
 
     out_dir.mkdir(parents=True, exist_ok=True)
     rows_path = out_dir / ROWS_FILE
-    done = _load_rows(rows_path)
+    found = _load_rows(rows_path)
+    ids = {c.id for c in spec.conditions}
+    done = {key: row for key, row in found.items() if key in ids}
+    if len(found) > len(done):  # the folder held another sweep (or this one before an edit)
+        log.warning(
+            "%s holds %d finished rows of another sweep file or an edited grid or base: this sweep "
+            "ignores them (they stay in the file); use a new --out, or delete %s, to start clean",
+            rows_path,
+            len(found) - len(done),
+            out_dir,
+        )
     todo = [c for c in spec.conditions if c.id not in done]
     cluster = None
     if scheduler is not None:

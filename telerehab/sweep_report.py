@@ -2,22 +2,50 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import defaultdict
 from collections.abc import Iterable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class Metric:
+    """One results column as the plots and summary.md show it."""
+
+    # the results.csv column (its unit stays the column's)
+    key: str
+    # axis label, with the shown unit
+    label: str
+    # summary.md column header, with the shown unit
+    header: str
+    # y scale of its plot: "linear", "log" (symlog when a value is <= 0), or "symlog"
+    scale: str
+    # shown value = column value x factor (a fraction shown in %)
+    factor: float = 1.0
+
+
 METRICS = (
-    ("tracking_rms_tail_rad", "master tracking RMS, t >= T/2 [rad]", True),
-    ("master_slave_rms_m", "master-slave RMS distance [m]", False),
-    ("peak_contact_force_norm_N", "peak contact force [N]", True),
-    ("force_tracking_rms_N", "force reflection error RMS [N]", True),
-    ("channel_energy_injected_J", "energy injected by the channel [J]", False),
-    ("H_hat_rel_error_final", "Ĥ error at the end, |Ĥ - H| / H", True),
-)
+    Metric("tracking_rms_tail_rad", "master tracking RMS, t >= T/2 [rad]",
+           "tracking RMS [rad]", "log"),
+    Metric("master_slave_rms_m", "master-slave RMS distance [m]", "master-slave RMS [m]",
+           "linear"),
+    Metric("peak_contact_force_norm_N", "peak contact force [N]", "peak force [N]", "log"),
+    # 0 N at RTT 0 with `direct`: on a log axis that point would fall off
+    Metric("force_tracking_rms_N", "force reflection error RMS [N]", "force error [N]",
+           "symlog"),
+    # a few J next to 10^4 J, and 0 J for the passive couplings
+    Metric("channel_energy_injected_J", "energy injected by the channel [J]",
+           "energy injected [J]", "symlog"),
+    Metric("H_hat_rel_error_final", "Ĥ error at the end, |Ĥ - H| / H [%]", "Ĥ error [%]",
+           "log", 100.0),
+)  # fmt: skip
 MODE_STYLE = {
     "off": ("tab:gray", "s"),
     "direct": ("tab:red", "o"),
@@ -40,6 +68,11 @@ def _median(values: Iterable[float]) -> float:
     return float(np.median(finite)) if finite else math.nan
 
 
+def _max(values: Iterable[float]) -> float:
+    finite = [v for v in values if not math.isnan(v)]
+    return max(finite) if finite else math.nan
+
+
 def _groups(rows: Iterable[dict[str, Any]], *keys: str) -> dict[tuple[Any, ...], list[dict]]:
     out: dict[tuple[Any, ...], list[dict]] = defaultdict(list)
     for row in rows:
@@ -55,6 +88,68 @@ def _loss(row: dict[str, Any]) -> float:
     )
 
 
+def _decade(value: float) -> float:
+    return 10.0 ** math.floor(math.log10(value))
+
+
+def _linthresh(values: Iterable[float]) -> float:
+    """Symlog's linear range: the decade of the smallest nonzero |value| (1 if none), so that
+    it and every larger value sit on the log part and 0 sits on the axis; at most 4 decades
+    below the largest, so round-off next to 0 does not stretch the axis."""
+    sizes = [abs(v) for v in values if v and math.isfinite(v)]
+    if not sizes:
+        return 1.0
+    return max(_decade(min(sizes)), _decade(max(sizes)) * 1e-4)
+
+
+def metric_figure(rows: list[dict[str, Any]], metric: Metric) -> Figure | None:
+    """One metric against round-trip delay, a line per mode (and loss); None if no values."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    with_rtt = [r for r in rows if r.get("rtt_ms") is not None]
+    losses = sorted({_loss(r) for r in with_rtt})
+    fig = Figure(figsize=(8, 5), dpi=110)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    shown: list[float] = []
+    for (mode, loss), group in sorted(
+        _groups(with_rtt, "mode", "network.loss_percent").items(), key=str
+    ):
+        by_rtt = _groups(group, "rtt_ms")
+        rtts = sorted(k[0] for k in by_rtt)
+        ys = [metric.factor * _median(_num(r.get(metric.key)) for r in by_rtt[(x,)]) for x in rtts]
+        unstable = [not all(r["stable"] for r in by_rtt[(x,)]) for x in rtts]
+        if all(math.isnan(y) for y in ys):
+            continue
+        color, marker = MODE_STYLE.get(str(mode), ("black", "x"))
+        alpha = (
+            1.0
+            if len(losses) == 1
+            else 0.35 + 0.65 * (1 - losses.index(_num(loss or 0)) / max(1, len(losses) - 1))
+        )
+        name = f"{mode}" + (f", loss {loss:g} %" if loss else "")
+        ax.plot(rtts, ys, marker=marker, color=color, alpha=alpha, label=name)
+        ux = [x for x, u in zip(rtts, unstable, strict=True) if u]
+        uy = [y for y, u in zip(ys, unstable, strict=True) if u]
+        if ux:
+            ax.scatter(ux, uy, s=120, facecolors="none", edgecolors="black", linewidths=1.5)
+        shown += [y for y in ys if not math.isnan(y)]
+    if not shown:
+        return None
+    if metric.scale == "symlog" or (metric.scale == "log" and min(shown) <= 0):
+        ax.set_yscale("symlog", linthresh=_linthresh(shown))
+    elif metric.scale == "log":
+        ax.set_yscale("log")
+    ax.set_xlabel("round-trip delay [ms]")
+    ax.set_ylabel(metric.label)
+    ax.set_title(f"{metric.label.split(' [')[0]} against round-trip delay (circled: unstable)")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
 def make_plots(rows: list[dict[str, Any]], out_dir: Path) -> list[Path]:
     """Each metric against round-trip delay per mode; heatmaps delay x loss per mode."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -66,44 +161,11 @@ def make_plots(rows: list[dict[str, Any]], out_dir: Path) -> list[Path]:
     if not with_rtt:
         return paths
     losses = sorted({_loss(r) for r in with_rtt})
-    for key, label, log_y in METRICS:
-        fig = Figure(figsize=(8, 5), dpi=110)
-        FigureCanvasAgg(fig)
-        ax = fig.add_subplot()
-        plotted = False
-        for (mode, loss), group in sorted(
-            _groups(with_rtt, "mode", "network.loss_percent").items(), key=str
-        ):
-            by_rtt = _groups(group, "rtt_ms")
-            rtts = sorted(k[0] for k in by_rtt)
-            ys = [_median(_num(r.get(key)) for r in by_rtt[(x,)]) for x in rtts]
-            unstable = [not all(r["stable"] for r in by_rtt[(x,)]) for x in rtts]
-            if all(math.isnan(y) for y in ys):
-                continue
-            color, marker = MODE_STYLE.get(str(mode), ("black", "x"))
-            alpha = (
-                1.0
-                if len(losses) == 1
-                else 0.35 + 0.65 * (1 - losses.index(_num(loss or 0)) / max(1, len(losses) - 1))
-            )
-            name = f"{mode}" + (f", loss {loss:g} %" if loss else "")
-            ax.plot(rtts, ys, marker=marker, color=color, alpha=alpha, label=name)
-            ux = [x for x, u in zip(rtts, unstable, strict=True) if u]
-            uy = [y for y, u in zip(ys, unstable, strict=True) if u]
-            if ux:
-                ax.scatter(ux, uy, s=120, facecolors="none", edgecolors="black", linewidths=1.5)
-            plotted = True
-        if not plotted:
+    for metric in METRICS:
+        fig = metric_figure(with_rtt, metric)
+        if fig is None:
             continue
-        if log_y:
-            ax.set_yscale("log")
-        ax.set_xlabel("round-trip delay [ms]")
-        ax.set_ylabel(label)
-        ax.set_title(f"{label.split(' [')[0]} against round-trip delay (circled: unstable)")
-        ax.grid(True, alpha=0.3)
-        ax.legend(fontsize=8)
-        fig.tight_layout()
-        path = out_dir / f"{key}_vs_rtt.png"
+        path = out_dir / f"{metric.key}_vs_rtt.png"
         fig.savefig(path)
         paths.append(path)
     if len(losses) > 1:
@@ -153,13 +215,15 @@ def findings(rows: list[dict[str, Any]]) -> list[str]:
     for (mode,), group in sorted(_groups(with_rtt, "mode").items(), key=str):
         stable_rtts = sorted({r["rtt_ms"] for r in group if r["stable"]})
         unstable_rtts = sorted({r["rtt_ms"] for r in group if not r["stable"]})
-        energy = max((_num(r["channel_energy_injected_J"]) for r in group), default=math.nan)
-        force = max((_num(r["peak_contact_force_norm_N"]) for r in group), default=math.nan)
+        energy = _max(_num(r["channel_energy_injected_J"]) for r in group)
+        force = _max(_num(r["peak_contact_force_norm_N"]) for r in group)
         if not unstable_rtts:
             out.append(
                 f"**{mode}**: stable in all {len(group)} runs up to {max(stable_rtts):g} ms round "
-                f"trip; peak contact force <= {_fmt(force)} N, channel energy injected <= "
-                f"{_fmt(energy)} J."
+                f"trip; peak contact force <= {_fmt(force)} N"
+                # `off` has no two-port channel, so no channel energy (None in its rows)
+                + ("" if math.isnan(energy) else f", channel energy injected <= {_fmt(energy)} J")
+                + "."
             )
         else:
             first = min(unstable_rtts)
@@ -178,10 +242,11 @@ def write_summary(rows: list[dict[str, Any]], path: Path, name: str, plots: list
     lines += [f"- {f}" for f in findings(rows)] + [""]
     keys = ("mode", "rtt_ms", "network.loss_percent")
     lines.append(
-        "| mode | RTT [ms] | loss [%] | runs | stable | tracking RMS [rad] | master-slave RMS [m] "
-        "| peak force [N] | force error [N] | energy injected [J] | Ĥ error |"
+        "| mode | RTT [ms] | loss [%] | runs | stable "
+        + "".join(f"| {m.header} " for m in METRICS)
+        + "|"
     )
-    lines.append("|---|---|---|---|---|---|---|---|---|---|---|")
+    lines.append("|---" * (5 + len(METRICS)) + "|")
 
     def order(item: tuple[tuple[Any, ...], list[dict]]) -> tuple[str, float, float]:
         mode, rtt, loss = item[0]
@@ -189,17 +254,19 @@ def write_summary(rows: list[dict[str, Any]], path: Path, name: str, plots: list
 
     for key, group in sorted(_groups(rows, *keys).items(), key=order):
         mode, rtt, loss = key
-        med = {m: _median(_num(r.get(m)) for r in group) for m, _, _ in METRICS}
+        shown = [m.factor * _median(_num(r.get(m.key)) for r in group) for m in METRICS]
         lines.append(
             f"| {mode} | {_fmt(_num(rtt))} | {_fmt(_num(loss or 0))} | {len(group)} | "
             f"{sum(bool(r['stable']) for r in group)}/{len(group)} | "
-            + " | ".join(_fmt(med[m]) for m, _, _ in METRICS)
+            + " | ".join(_fmt(v) for v in shown)
             + " |"
         )
     lines.append("")
     lines.append("Medians over the runs of each row (seeds, patients, trajectories). A run is "
                  "unstable from the first tick where the contact force passes 100 N, a state "
-                 "goes non-finite, or the slave leaves reach.")  # fmt: skip
+                 "goes non-finite, or the slave leaves reach. Ĥ error = |Ĥ - H| / H at the "
+                 "end, worst axis, in % (results.csv's H_hat_rel_error_final is the "
+                 "fraction).")  # fmt: skip
     if plots:
         lines += ["", "## Plots", ""] + [f"![{p.stem}](plots/{p.name})" for p in plots]
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")
