@@ -126,7 +126,6 @@ class Relay:
         self._have = {d: False for d in DIRECTIONS}
         self._delivered = {"master": 0, "slave": 0}
         self._grants: dict[str, zenoh.Publisher] = {}
-        self.boot_ns = time.time_ns()
         # statistics rows for viewers: telemetry in realtime, kept for the recording in lockstep
         self._telemetry_pub: zenoh.Publisher | None = None
         self._telemetry_seq = 0

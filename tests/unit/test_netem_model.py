@@ -638,3 +638,11 @@ def test_a_long_links_latency_log_stays_small_and_its_percentiles_close() -> Non
     assert p50 == pytest.approx(np.percentile(samples, 50), rel=1e-3)
     assert p99 == pytest.approx(np.percentile(samples, 99), rel=1e-3)
     assert log.count == len(samples) and log.sum_ns == int(samples.sum())
+
+
+def test_the_relay_has_one_boot_for_its_control_messages_and_its_telemetry() -> None:
+    from common.config import Config
+    from netem.relay import Relay, RelayOptions
+
+    relay = Relay(Config(), RelayOptions())
+    assert relay._auth.boot == relay.boot_ns  # hellos and grants carry what telemetry does
