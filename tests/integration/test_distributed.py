@@ -244,14 +244,17 @@ def test_realtime_run_paces_at_1_kHz_and_reports_timing(procs: Processes, tmp_pa
         assert site["ticks"] == 1000 and site["completed"]
         assert timing["ticks"] == 1000
         assert timing["period_jitter_us"]["p50"] < 1000
-        # the tick times on disk, an independent record: no tick starts before its deadline,
-        # and 1000 ticks of 1 ms span about a second of wall time: neither a free-running
-        # loop (far less) nor a 100 Hz one (ten times more)
+        # the tick times on disk, an independent record: the deadlines 1 ms apart, no tick
+        # starts before its deadline, and 1000 ticks span about a second of wall time:
+        # neither a free-running loop (far less) nor a 100 Hz one (ten times more). Tick 0
+        # itself may start late (1.4 ms seen on a slow VM), which shortens the span
         ticks = pq.read_table(tmp_path / role / f"{role}_timing.parquet")
         start = ticks.column("start_ns").to_numpy()
-        assert np.all(start >= ticks.column("deadline_ns").to_numpy())
+        deadline = ticks.column("deadline_ns").to_numpy()
+        assert np.all(np.diff(deadline) == 1_000_000)
+        assert np.all(start >= deadline)
         span_s = (start[-1] - start[0]) * 1e-9
-        assert 0.998 <= span_s <= 1.2, span_s
+        assert 0.99 <= span_s <= 1.2, span_s
         missed = ticks.column("end_ns").to_numpy() > ticks.column("deadline_ns").to_numpy() + 1e6
         assert timing["deadline_misses"] == int(missed.sum())
     # the master's samples flow: the first within the first half of the run (101 ms after
