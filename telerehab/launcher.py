@@ -18,11 +18,12 @@ from pathlib import Path
 from typing import IO, Any, Literal
 
 from common.config import Config, config_to_toml
-from common.errors import ConfigError, TelerehabError, TransportError
+from common.errors import TelerehabError, TransportError
 from common.protocol import Keys
-from telerehab.viz.spec import be_nice
+from telerehab.viz.spec import be_nice, rerun_spec_for
 from telerehab_runtime.auth import RELAY_ENV_VAR, derive_relay_key, load_key, relay_key_text
 from telerehab_runtime.control_auth import KeyRing
+from telerehab_runtime.options import make_out_dir
 from telerehab_runtime.transport import READY_PREFIX, check_endpoint
 
 log = logging.getLogger(__name__)
@@ -122,8 +123,6 @@ class Launch:
         self.pgid: int | None = None
         self.endpoint = opts.listen or f"tcp/127.0.0.1:{free_port()}"
         self.run_id = opts.run_id or f"{opts.session}-{time.strftime('%Y%m%dT%H%M%S')}"
-        from telerehab.viz.after_run import rerun_spec_for
-
         self.rerun = rerun_spec_for(opts.rerun, opts.out_dir)
         # live runs are shown (and saved) by the bridge process
         self.bridge = self.rerun.enabled and opts.clock == "realtime"
@@ -188,12 +187,7 @@ class Launch:
     def start(self) -> None:
         """Start every process in one process group and wait for each readiness line."""
         o = self.opts
-        try:
-            o.out_dir.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise ConfigError(
-                f"--out {o.out_dir}: cannot make the folder: {exc.strerror}"
-            ) from None
+        make_out_dir(o.out_dir)
         self.clear_outputs()
         (o.out_dir / "config.toml").write_text(config_to_toml(self.cfg), encoding="utf-8")
         # all at once: the connecting processes keep trying (up to --peer-timeout) until the

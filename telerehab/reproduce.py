@@ -39,7 +39,8 @@ def rbf_off_ablation(cfg: Config, with_rbf: dict[str, Any]) -> dict[str, Any]:
 
 def save_inproc_recording(result: Any, out_dir: Path, rerun: str) -> Path | None:
     """The in-process run as one Rerun recording (both sites' traces, after the fact)."""
-    from telerehab.viz.after_run import record_run, rerun_spec_for
+    from telerehab.viz.after_run import record_run
+    from telerehab.viz.spec import rerun_spec_for
 
     cfg = result.cfg
     master_events, _ = result.master.events_since(0)
@@ -139,7 +140,11 @@ def print_network(metrics: dict[str, Any], console: Console) -> None:
 
 def failed_checks(metrics: dict[str, Any]) -> list[str]:
     """The SPEC §5 checks the run fails (those that do not apply are not counted)."""
-    return [what for what, _, ok in spec_checks(metrics) if ok is False]
+    return _failed(spec_checks(metrics))
+
+
+def _failed(checks: list[tuple[str, str, bool | None]]) -> list[str]:
+    return [what for what, _, ok in checks if ok is False]
 
 
 def print_summary(metrics: dict[str, Any], out_dir: Path, console: Console | None = None) -> None:
@@ -154,7 +159,7 @@ def print_summary(metrics: dict[str, Any], out_dir: Path, console: Console | Non
         verdict = "-" if ok is None else "[green]pass[/]" if ok else "[red]FAIL[/]"
         table.add_row(what, measured, verdict)
     console.print(table)
-    failed = failed_checks(metrics)
+    failed = _failed(checks)
     if failed:
         judged = sum(ok is not None for _, _, ok in checks)
         console.print(

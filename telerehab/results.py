@@ -11,9 +11,9 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from common.errors import ConfigError
 from common.traces import merge_site_tables
 from telerehab_runtime.files import write_metrics
+from telerehab_runtime.options import make_out_dir
 
 log = logging.getLogger(__name__)
 
@@ -31,10 +31,7 @@ def write_outputs(
     figures: bool = True,
 ) -> dict[str, Any]:
     """Write metrics.json, the merged traces.parquet and (optionally) Figures 3-11."""
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ConfigError(f"--out {out_dir}: cannot make the folder: {exc.strerror}") from None
+    make_out_dir(out_dir)
     from common.config import config_from_dict, config_to_toml
     from telerehab_runtime.files import read_text
 

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from common.errors import Interrupted, TelerehabError
+from common.errors import ConfigError, Interrupted, TelerehabError
 from telerehab_runtime.transport import ZenohOptions
 
 ENV_KEY = "TELEREHAB_KEY"
@@ -62,6 +62,15 @@ def add_set_arg(p: argparse.ArgumentParser) -> None:
         metavar="KEY=VALUE",
         help="override one setting, e.g. --set master.gamma=0.1 (repeatable)",
     )
+
+
+def make_out_dir(path: Path) -> None:
+    """Make the --out folder (and its parents); one that cannot be made is a ConfigError
+    naming --out."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"--out {path}: cannot make the folder: {exc.strerror}") from None
 
 
 def add_config_args(p: argparse.ArgumentParser) -> None:

@@ -3,7 +3,6 @@ nothing live to show, and the traces hold every row), with the blueprint beside 
 
 from __future__ import annotations
 
-import logging
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -13,30 +12,11 @@ import numpy as np
 from common.config import Config
 from common.protocol import DIRECTIONS
 from common.trajectory import patient_rest_point
-from telerehab.viz.spec import RerunSpec, no_display_reason, parse_rerun_spec
+from telerehab.viz.spec import RerunSpec
 from telerehab_runtime.files import load_trajectory
-
-log = logging.getLogger(__name__)
 
 # (t_s, before, after, reason, gap_s) of one safety transition
 Transition = tuple[float, str, str, str, float]
-
-
-def rerun_spec_for(text: str, out_dir: Path) -> RerunSpec:
-    """`save` means OUT/run.rrd; anything else is a --rerun spec. `spawn` where no viewer can
-    show (a headless host) saves OUT/run.rrd instead, and says so."""
-    spec = parse_rerun_spec(f"save={out_dir / 'run.rrd'}" if text == "save" else text)
-    reason = no_display_reason() if spec.mode == "spawn" else ""
-    if reason:
-        path = out_dir / "run.rrd"
-        log.warning(
-            "--rerun spawn: %s, so no viewer can open; saving the recording to %s instead "
-            "(open it with: rerun %s; or --rerun serve, and connect a viewer from another "
-            "host)",
-            reason, path, path,
-        )  # fmt: skip
-        spec = parse_rerun_spec(f"save={path}")
-    return spec
 
 
 def transitions_from_report(safety: Mapping[str, Any]) -> list[Transition]:

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import logging
 import os
 import re
 import sys
@@ -14,6 +15,8 @@ from pathlib import Path
 from typing import Literal
 
 from common.errors import ConfigError
+
+log = logging.getLogger(__name__)
 
 Mode = Literal["off", "spawn", "connect", "serve", "save"]
 # rerun's own default viewer/proxy address and gRPC port
@@ -125,6 +128,23 @@ def parse_rerun_spec(text: str) -> RerunSpec:
             raise bad(f"save path {value!r} must end in .rrd")
         return RerunSpec(mode="save", path=path)
     raise bad(f"unknown choice {name!r}")
+
+
+def rerun_spec_for(text: str, out_dir: Path) -> RerunSpec:
+    """`save` means OUT/run.rrd; anything else is a --rerun spec. `spawn` where no viewer can
+    show (a headless host) saves OUT/run.rrd instead, and says so."""
+    spec = parse_rerun_spec(f"save={out_dir / 'run.rrd'}" if text == "save" else text)
+    reason = no_display_reason() if spec.mode == "spawn" else ""
+    if reason:
+        path = out_dir / "run.rrd"
+        log.warning(
+            "--rerun spawn: %s, so no viewer can open; saving the recording to %s instead "
+            "(open it with: rerun %s; or --rerun serve, and connect a viewer from another "
+            "host)",
+            reason, path, path,
+        )  # fmt: skip
+        spec = parse_rerun_spec(f"save={path}")
+    return spec
 
 
 def build_parser(p: argparse.ArgumentParser) -> argparse.ArgumentParser:

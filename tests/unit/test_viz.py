@@ -478,7 +478,7 @@ def test_no_display_reason_names_the_headless_case() -> None:
 def test_spawn_without_a_display_saves_the_run_instead(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
 ) -> None:
-    from telerehab.viz.after_run import rerun_spec_for
+    from telerehab.viz.spec import rerun_spec_for
 
     monkeypatch.setattr(sys, "platform", "linux")
     monkeypatch.delenv("DISPLAY", raising=False)
