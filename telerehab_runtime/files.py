@@ -5,14 +5,18 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from common.config import Config, config_from_toml
 from common.errors import ConfigError
-from common.metrics import json_safe
 from common.netem_spec import NetemSpec, parse_netem
-from common.plant import Arm
-from common.trajectory import Trajectory, make_trajectory
+
+if TYPE_CHECKING:
+    from common.trajectory import Trajectory
+
+# (the trajectory, the plant and the metrics are imported where they are used: they bring
+# numpy, ~0.2 s of CPU on a slow VM, which `telerehab run` would otherwise spend loading its
+# config before it starts any of its processes)
 
 
 def read_text(path: str | Path) -> str:
@@ -56,9 +60,14 @@ def load_trajectory(cfg: Config) -> Trajectory:
             csv_text = read_text(cfg.trajectory.csv_path)
         except ConfigError as exc:
             raise ConfigError(f"trajectory.csv_path: {exc}") from None
+    from common.plant import Arm
+    from common.trajectory import make_trajectory
+
     return make_trajectory(cfg.trajectory, Arm.from_config(cfg.arm), cfg.arm.elbow, csv_text)
 
 
 def write_metrics(path: Path, metrics: dict[str, Any]) -> None:
     """A JSON document (metrics.json, a process's report), with NaN and inf as null."""
+    from common.metrics import json_safe
+
     path.write_text(json.dumps(json_safe(metrics), indent=2) + "\n", encoding="utf-8")
