@@ -377,15 +377,12 @@ def figures(
 
 
 def bare_pacer(seconds: float) -> dict[str, Any]:
-    """The floor: a 1 kHz Pacer loop doing nothing, in a fresh process."""
+    """The floor: a 1 kHz Pacer loop doing nothing, under the normal scheduler, in a fresh
+    process (`telerehab check`'s loop)."""
     code = (
-        "import json, time\n"
-        "from telerehab_runtime.clock import Pacer, TickTiming\n"
-        f"n = {int(seconds * 1000)}\n"
-        "p = Pacer(1_000_000, time.monotonic_ns() + 50_000_000); t = TickTiming(p)\n"
-        "for k in range(n):\n"
-        "    b = p.wait(k); t.record(b, time.monotonic_ns())\n"
-        "print(json.dumps(t.summary()))\n"
+        "import json\n"
+        "from telerehab.check import bare_loop\n"
+        f"print(json.dumps(bare_loop({seconds!r}, rt_priority=0)[0]))\n"
     )
     done = subprocess.run(
         [sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=True

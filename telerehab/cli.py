@@ -13,6 +13,7 @@ from typing import Any
 
 from common.errors import ConfigError, TelerehabError, TransportError
 from telerehab_runtime.options import (
+    DEFAULT_RT_PRIORITY,
     ENV_KEY,
     add_config_args,
     add_session_args,
@@ -135,10 +136,60 @@ def _cmd_run(args: argparse.Namespace) -> int:
         + (f", deadline misses {100 * miss:.3f} %" if miss is not None else "")
         + f"; results in {args.out}/"
     )
+    warning = timing_warning(timing)
+    if warning:
+        console.print(warning, style="yellow", highlight=False)
     if metrics["run"].get("interrupted"):
         console.print("interrupted: the processes were stopped cleanly, outputs are complete")
         return 130
     return 0
+
+
+def timing_warning(timing: dict[str, Any]) -> str:
+    """The end-of-run warning of a realtime run whose loops missed their deadlines, from its
+    merged `timing` ("" when they kept them, and for lockstep runs)."""
+    from telerehab_runtime.realtime import missed_deadlines_warning
+
+    work = {
+        role: w["p99"]
+        for role, w in (timing.get("control_work_us") or {}).items()
+        if w.get("p99") is not None
+    }
+    return missed_deadlines_warning(timing.get("deadline_miss_rate"), work)
+
+
+def _cmd_check(args: argparse.Namespace) -> int:
+    from rich.table import Table
+
+    from telerehab.check import NO, findings_json, overall, run_checks
+    from telerehab.console import make_console
+
+    if args.seconds <= 0:
+        raise ConfigError(f"--seconds must be positive (got {args.seconds:g})")
+    findings, raw = run_checks(args.seconds, args.rt_priority)
+    verdict = overall(findings)
+    if args.json:
+        print(json.dumps(findings_json(findings, raw), indent=2))
+        return 1 if verdict == NO else 0
+    table = Table(title="can this host keep a live session's 1 kHz loops?")
+    for column in ("check", "measured", "verdict", "what to do"):
+        table.add_column(column, overflow="fold")
+    style = {"ok": "green", "marginal": "yellow", "no": "bold red"}
+    for f in findings:
+        table.add_row(f.name, f.measured, f"[{style[f.verdict]}]{f.verdict}[/]", f.advice)
+    console = make_console()
+    console.print(table)
+    load = ", ".join(f"{x:.2f}" for x in raw["load_average"])
+    console.print(
+        {
+            "ok": "ready: the defaults of `telerehab run` should hold RUN here",
+            "marginal": "usable, with the caveats above: expect some DEGRADED ticks",
+            "no": "not ready: a live session here will degrade (a lockstep run is not "
+            "affected: `telerehab reproduce`, `--clock lockstep`)",
+        }[verdict]
+        + f" (load average {load}; measured now, a shared host varies)"
+    )
+    return 1 if verdict == NO else 0
 
 
 def _print_auth(metrics: dict[str, Any], console: Any) -> None:
@@ -545,7 +596,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--rt-priority",
         type=int,
-        default=10,
+        default=DEFAULT_RT_PRIORITY,
         metavar="N",
         help="realtime: SCHED_FIFO priority of the processes' loop threads, if permitted "
         "(0: the normal scheduler; default: %(default)s)",
@@ -554,6 +605,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     _add_rerun_arg(p)
     p.set_defaults(func=_cmd_run)
+
+    p = sub.add_parser(
+        "check",
+        help="can this host keep a live session's 1 kHz loops? (a few seconds)",
+        description="Measure what a live session's dependability depends on here: the CPUs, "
+        "SCHED_FIFO and /dev/cpu_dma_latency permissions, how fast this host runs the "
+        "control code, and a bare 1 kHz loop paced as a site paces its control thread. "
+        "Exit code 0 when the host is ready or usable with caveats, 1 when a live session "
+        "here would degrade. Run it on each host of a two-host session, as the user that "
+        "runs the sites.",
+    )
+    p.add_argument(
+        "--seconds",
+        type=float,
+        default=3.0,
+        metavar="S",
+        help="how long the bare 1 kHz loop runs (default: %(default)s)",
+    )
+    p.add_argument(
+        "--rt-priority",
+        type=int,
+        default=DEFAULT_RT_PRIORITY,
+        metavar="N",
+        help="the SCHED_FIFO priority the sites will use (default, as theirs: %(default)s)",
+    )
+    p.add_argument("--json", action="store_true", help="print the findings as JSON")
+    p.set_defaults(func=_cmd_check)
 
     p = sub.add_parser(
         "sweep",

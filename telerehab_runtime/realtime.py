@@ -14,6 +14,12 @@ from collections.abc import Iterator
 
 log = logging.getLogger(__name__)
 
+# the pacer spins this long before each deadline [ns]: in SCHED_FIFO the sleep wakes on time
+# (wake-up p99 ~90 µs with 100 µs of spin, measured on this VM) and every 100 µs less spin is
+# 10 % of a CPU more for the other processes; the normal scheduler wakes later
+FIFO_SPIN_NS = 100_000
+SPIN_NS = 300_000
+
 
 def make_realtime(priority: int) -> bool:
     """Put the calling thread in SCHED_FIFO at `priority` (1-99; 0 does nothing).
@@ -76,7 +82,7 @@ CPU_DMA_LATENCY = "/dev/cpu_dma_latency"
 
 
 @contextlib.contextmanager
-def cpus_awake(enabled: bool, path: str = CPU_DMA_LATENCY) -> Iterator[bool]:
+def cpus_awake(enabled: bool, path: str = CPU_DMA_LATENCY, *, warn: bool = True) -> Iterator[bool]:
     """While in the block, ask the kernel for a CPU wake-up latency of 0 µs (PM QoS), so that
     idle CPUs poll instead of halting; yields whether the request holds.
 
@@ -84,16 +90,18 @@ def cpus_awake(enabled: bool, path: str = CPU_DMA_LATENCY) -> Iterator[bool]:
     then waits for the host: a bare loop alone woke more than 1 ms late in 0.24-0.71 % of
     ticks with a p99 of 290-670 µs, and 0.13 % with a p99 of ~80 µs under this request
     (docs/BENCHMARKS.md). It is what cyclictest does; it costs idle CPU time (polling) and
-    power, and needs root (otherwise a warning, and nothing changes)."""
+    power, and needs root (otherwise a warning, unless `warn` is false, and nothing
+    changes)."""
     fd = None
     if enabled:
         try:
             fd = os.open(path, os.O_WRONLY)
             os.write(fd, struct.pack("i", 0))
         except OSError as exc:
-            log.warning(
-                "cannot keep the CPUs out of idle via %s (%s): wake-ups may be late", path, exc
-            )
+            if warn:
+                log.warning(
+                    "cannot keep the CPUs out of idle via %s (%s): wake-ups may be late", path, exc
+                )
             if fd is not None:
                 os.close(fd)
             fd = None
@@ -123,3 +131,25 @@ def promote_threads() -> int:
                 os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
                 promoted += 1
     return promoted
+
+
+# a realtime run whose loops missed more of their deadlines than this says so at its end: the
+# host, not the link, then makes the DEGRADED ticks (a quiet 2-vCPU VM missed < 0.1 %)
+MISS_WARN_RATE = 0.01
+
+
+def missed_deadlines_warning(
+    miss_rate: float | None, work_p99_us: dict[str, float], loops: str = "the control loops"
+) -> str:
+    """One line for the end of a realtime run whose loops missed more than MISS_WARN_RATE
+    of their deadlines ("" otherwise): how many, the work per tick at p99 by process, and
+    what to run to see why."""
+    if miss_rate is None or miss_rate <= MISS_WARN_RATE:
+        return ""
+    work = ", ".join(f"{role} {us:.0f} µs" for role, us in work_p99_us.items())
+    return (
+        f"warning: {loops} missed {100 * miss_rate:.1f} % of the deadlines"
+        + (f" (work per tick p99: {work})" if work else "")
+        + ": this host did not keep the tick rate, so DEGRADED or HOLD ticks may be its "
+        "doing, not the link's; `telerehab check` measures what it keeps"
+    )

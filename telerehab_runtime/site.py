@@ -61,10 +61,13 @@ from telerehab_runtime.files import load_trajectory, write_metrics
 from telerehab_runtime.lockstep import LockstepWait, StopFlag, Stopped
 from telerehab_runtime.options import ProcessOptions
 from telerehab_runtime.realtime import (
+    FIFO_SPIN_NS,
+    SPIN_NS,
     cpus_awake,
     helper_priority,
     make_helper_realtime,
     make_realtime,
+    missed_deadlines_warning,
     promote_threads,
     set_helpers_priority,
 )
@@ -107,11 +110,6 @@ MAX_SENDER_BEHIND = 100
 # the GIL is handed between threads at least this often [s] (CPython's default is 5 ms, a
 # whole control tick longer than the chores need)
 SWITCH_INTERVAL_S = 0.0002
-# the pacer spins this long before each deadline [ns]: in SCHED_FIFO the sleep wakes on time
-# (wake-up p99 ~90 µs with 100 µs of spin, measured on this VM) and every 100 µs less spin is
-# 10 % of a CPU more for the other processes; the normal scheduler wakes later
-FIFO_SPIN_NS = 100_000
-SPIN_NS = 300_000
 
 
 class SiteCore(Protocol):
@@ -615,6 +613,14 @@ class Site:
             self.role, self.core.k, "completed" if completed else error or "stopped early",
             "" if out_dir is None else f"; outputs in {out_dir}/",
         )  # fmt: skip
+        timing = metrics["timing"]
+        warning = missed_deadlines_warning(
+            timing.get("deadline_miss_rate"),
+            {self.role: timing["work_us"]["p99"]} if timing.get("work_us") else {},
+            loops="its control loop",
+        )
+        if warning:
+            log.warning("%s: %s", self.role, warning.removeprefix("warning: "))
         return SiteReport(self.role, self.core.k, completed, metrics)
 
 
