@@ -115,9 +115,7 @@ def test_a_peer_without_keys_changes_nothing(procs: Processes, tmp_path: Path, c
     session = f"rogue-{clock}"
     session_key, relay_key = make_keys(tmp_path)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    # lockstep: ~2.5 s of wall time per simulated second on a slow VM; the rogue stops at
-    # tick 1000, and the rest must still be the in-process run bit for bit
-    duration = "3"
+    duration = "3" if clock == "realtime" else "10"
     relay = procs.start("netem", "netem", "-l", endpoint, "--key-file", relay_key,
                         "--duration", duration,
                         *common_args(session, tmp_path, "netem", clock))  # fmt: skip
