@@ -107,7 +107,8 @@ class Rogue:
         self.session.close()
 
 
-@pytest.mark.parametrize("clock", ["realtime", "lockstep"])
+@pytest.mark.parametrize("clock", [pytest.param("realtime", marks=pytest.mark.host_timing),
+                                   "lockstep"])  # fmt: skip
 def test_a_peer_without_keys_changes_nothing(procs: Processes, tmp_path: Path, clock: str) -> None:
     """The issue's rogue against keyed processes: every forged message is counted per
     reason, none is applied: the relay keeps its settings, the slave runs in RUN, and in

@@ -236,6 +236,7 @@ def test_two_sessions_on_one_network_do_not_see_each_other(
         assert slave["inbox"]["arrived"] == alone.arrived
 
 
+@pytest.mark.host_timing
 def test_realtime_run_paces_at_1_kHz_and_reports_timing(procs: Processes, tmp_path: Path) -> None:
     run_three(procs, tmp_path, free_port(), clock="realtime", config_args=("--duration", "1.0"))
     for role in ("master", "slave"):

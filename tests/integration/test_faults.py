@@ -33,7 +33,7 @@ from telerehab_runtime.transport import ZenohOptions, open_session
 from tests.support import Process, Processes, common_args, free_port, timing_a_fault
 
 # multiprocess runs of a few seconds each
-pytestmark = [pytest.mark.integration, pytest.mark.slow]
+pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.host_timing]
 
 HOLD, RUN = SAFETY_STATES.index("HOLD"), SAFETY_STATES.index("RUN")
 DURATION = "6"

@@ -62,6 +62,7 @@ def test_master_and_slave_on_two_hosts(
     assert slave_json["inbox"]["accepted"] == 995
 
 
+@pytest.mark.host_timing
 def test_direct_two_hosts_master_connects_to_the_slave(
     two_hosts: tuple[str, str, str, str], procs: Processes, tmp_path: Path
 ) -> None:
