@@ -161,7 +161,7 @@ def timing_warning(timing: dict[str, Any]) -> str:
 def _cmd_check(args: argparse.Namespace) -> int:
     from rich.table import Table
 
-    from telerehab.check import NO, findings_json, overall, run_checks
+    from telerehab.check import MARGINAL, NO, OK, findings_json, overall, run_checks
     from telerehab.console import make_console
 
     if args.seconds <= 0:
@@ -174,7 +174,7 @@ def _cmd_check(args: argparse.Namespace) -> int:
     table = Table(title="can this host keep a live session's 1 kHz loops?")
     for column in ("check", "measured", "verdict", "what to do"):
         table.add_column(column, overflow="fold")
-    style = {"ok": "green", "marginal": "yellow", "no": "bold red"}
+    style = {OK: "green", MARGINAL: "yellow", NO: "bold red"}
     for f in findings:
         table.add_row(f.name, f.measured, f"[{style[f.verdict]}]{f.verdict}[/]", f.advice)
     console = make_console()
@@ -182,9 +182,9 @@ def _cmd_check(args: argparse.Namespace) -> int:
     load = ", ".join(f"{x:.2f}" for x in raw["load_average"])
     console.print(
         {
-            "ok": "ready: the defaults of `telerehab run` should hold RUN here",
-            "marginal": "usable, with the caveats above: expect some DEGRADED ticks",
-            "no": "not ready: a live session here will degrade (a lockstep run is not "
+            OK: "ready: the defaults of `telerehab run` should hold RUN here",
+            MARGINAL: "usable, with the caveats above: expect some DEGRADED ticks",
+            NO: "not ready: a live session here will degrade (a lockstep run is not "
             "affected: `telerehab reproduce`, `--clock lockstep`)",
         }[verdict]
         + f" (load average {load}; measured now, a shared host varies)"
