@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import socket
 import threading
 import time
 from dataclasses import asdict, dataclass
@@ -76,8 +77,11 @@ def judge_fifo(priority: int, error: str | None) -> Finding:
         return Finding(name, f"SCHED_FIFO {priority} permitted", OK)
     return Finding(
         name, f"SCHED_FIFO {priority} refused ({error})", MARGINAL,
-        "run the sites as root or give python CAP_SYS_NICE (setcap cap_sys_nice+ep, or "
-        "LimitRTPRIO in a systemd unit); without it the loops miss more under load",
+        f"run the sites as root, or allow SCHED_FIFO for their user: `rtprio {priority}` in "
+        f"/etc/security/limits.conf (LimitRTPRIO={priority} in a systemd unit), or "
+        "CAP_SYS_NICE on the real interpreter (setcap cap_sys_nice+ep \"$(readlink -f "
+        "\"$(which python)\")\"; every user of that interpreter gets it); without it the loops "
+        "miss more under load",
     )  # fmt: skip
 
 
@@ -90,49 +94,60 @@ def judge_wakeup(held: bool | None) -> Finding:
         return Finding(name, "/dev/cpu_dma_latency held at 0 µs", OK)
     return Finding(
         name, "/dev/cpu_dma_latency not writable", MARGINAL,
-        "as root the sites keep the CPUs polling; otherwise an idle vCPU wakes the loop late",
+        "only root may write it by default (a udev rule such as KERNEL==\"cpu_dma_latency\", "
+        "GROUP=\"realtime\", MODE=\"0660\" lets a group); without it an idle CPU wakes the "
+        "loop late",
     )  # fmt: skip
 
 
 def judge_engine(us_per_tick: float) -> Finding:
     """How fast this host runs the control code now, against what the live targets needed."""
-    measured = f"the in-process engine: {us_per_tick:.0f} µs per tick (both sites and the link)"
+    measured = (
+        f"the control code, run in one process: {us_per_tick:.0f} µs per tick (both sites "
+        "and the link)"
+    )
     name = "CPU speed"
     if us_per_tick <= ENGINE_OK_US:
         return Finding(name, measured, OK)
     if us_per_tick <= ENGINE_MARGINAL_US:
         return Finding(
             name, measured, MARGINAL,
-            f"above {ENGINE_OK_US:.0f} µs a live tick's work nears its budget: expect ~1 % "
-            "of deadlines missed and some DEGRADED ticks (no holds were measured there)",
+            "a live site's tick costs 2-3x its share of this, with four processes on the "
+            f"CPUs: above {ENGINE_OK_US:.0f} µs (between the 42 and the 107-154 µs rounds of "
+            "docs/BENCHMARKS.md) its work p99 nears 200 µs; expect ~1 % of deadlines missed "
+            "and some DEGRADED ticks (no holds were measured there)",
         )  # fmt: skip
     return Finding(
         name, measured, NO,
-        f"above {ENGINE_MARGINAL_US:.0f} µs the loops cannot keep 1 kHz (19 % of "
-        "deadlines missed were measured at 193 µs): use a faster or less shared host",
+        f"above {ENGINE_MARGINAL_US:.0f} µs the loops cannot keep 1 kHz (19-54 % of "
+        "deadlines missed were measured at 181-193 µs): use a faster or less shared host",
     )  # fmt: skip
 
 
 def judge_loop(summary: dict[str, Any], fifo: bool) -> Finding:
     """A bare 1 kHz loop's timing here (`TickTiming.summary`)."""
-    miss = float(summary["deadline_miss_rate"])
-    jitter = summary["period_jitter_us"]["p99"]
-    worst_us = summary["wake_lateness_us"]["max"]
+    ticks, misses = summary["ticks"], summary["deadline_misses"]
+    miss = misses / ticks
+    late = summary["wake_lateness_us"]
     measured = (
-        f"{summary['ticks']} ticks{' in SCHED_FIFO' if fifo else ''}: {100 * miss:.2f} % "
-        f"missed, period jitter p99 {jitter:.0f} µs, the latest woke {worst_us / 1e3:.1f} ms "
-        "late"
+        f"{ticks} ticks{' in SCHED_FIFO' if fifo else ''}: {misses} missed ({100 * miss:.2f} "
+        f"%), wake-up late by {_us(late['p99'])} at p99, {_us(late['max'])} at worst"
     )
     name = "1 kHz loop"
     if miss <= LOOP_OK_MISS:
         return Finding(name, measured, OK)
     advice = (
-        "this host stalls a loop that does nothing: other processes, or the VM's host, take "
-        "the CPUs"
+        "this host stalls a loop that does nothing: other processes, or (on a VM) its host, "
+        "take the CPUs" + ("" if fifo else " (this loop ran without SCHED_FIFO: see above)")
     )
     if miss <= LOOP_MARGINAL_MISS:
         return Finding(name, measured, MARGINAL, advice)
     return Finding(name, measured, NO, advice + "; a live session here will degrade")
+
+
+def _us(value: float) -> str:
+    """A duration in µs, in ms from 10 ms on."""
+    return f"{value / 1e3:.1f} ms" if value >= 10_000 else f"{value:.0f} µs"
 
 
 # -- measurements (the shell) ---------------------------------------------------------------
@@ -230,6 +245,15 @@ def run_checks(seconds: float, rt_priority: int) -> tuple[list[Finding], dict[st
         judge_loop(loop, fifo),
     ]
     raw = {
+        "host": socket.gethostname(),
+        "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "seconds": seconds,
+        "thresholds": {
+            "engine_ok_us": ENGINE_OK_US,
+            "engine_marginal_us": ENGINE_MARGINAL_US,
+            "loop_ok_miss": LOOP_OK_MISS,
+            "loop_marginal_miss": LOOP_MARGINAL_MISS,
+        },
         "cpus": {"usable": usable, "total": total},
         "load_average": list(os.getloadavg()),
         "rt_priority": rt_priority,
@@ -238,7 +262,13 @@ def run_checks(seconds: float, rt_priority: int) -> tuple[list[Finding], dict[st
         "engine_us_per_tick": engine,
         "loop": {
             k: loop[k]
-            for k in ("ticks", "deadline_miss_rate", "period_jitter_us", "wake_lateness_us")
+            for k in (
+                "ticks",
+                "deadline_misses",
+                "deadline_miss_rate",
+                "period_jitter_us",
+                "wake_lateness_us",
+            )
         },
     }
     return findings, raw

@@ -19,6 +19,7 @@ from telerehab_runtime.options import (
     add_session_args,
     add_set_arg,
     resolve_config,
+    rt_priority_arg,
     with_netem_args,
 )
 
@@ -158,14 +159,19 @@ def timing_warning(timing: dict[str, Any]) -> str:
     return missed_deadlines_warning(timing.get("deadline_miss_rate"), work)
 
 
+# `telerehab check`'s table in a pipe or a log [characters]: its long cells fold to fit
+CHECK_PIPE_WIDTH = 120
+
+
 def _cmd_check(args: argparse.Namespace) -> int:
     from rich.table import Table
 
     from telerehab.check import MARGINAL, NO, OK, findings_json, overall, run_checks
     from telerehab.console import make_console
 
-    if args.seconds <= 0:
-        raise ConfigError(f"--seconds must be positive (got {args.seconds:g})")
+    if args.seconds < 1:
+        # the ok threshold is 0.1 % of the ticks: fewer than 1000 cannot tell it
+        raise ConfigError(f"--seconds must be 1 or more (got {args.seconds:g})")
     findings, raw = run_checks(args.seconds, args.rt_priority)
     verdict = overall(findings)
     if args.json:
@@ -177,7 +183,7 @@ def _cmd_check(args: argparse.Namespace) -> int:
     style = {OK: "green", MARGINAL: "yellow", NO: "bold red"}
     for f in findings:
         table.add_row(f.name, f.measured, f"[{style[f.verdict]}]{f.verdict}[/]", f.advice)
-    console = make_console()
+    console = make_console(pipe_width=CHECK_PIPE_WIDTH)
     console.print(table)
     load = ", ".join(f"{x:.2f}" for x in raw["load_average"])
     console.print(
@@ -187,7 +193,9 @@ def _cmd_check(args: argparse.Namespace) -> int:
             NO: "not ready: a live session here will degrade (a lockstep run is not "
             "affected: `telerehab reproduce`, `--clock lockstep`)",
         }[verdict]
-        + f" (load average {load}; measured now, a shared host varies)"
+        + f" (load average {load}). Measured now: a shared host varies, so run it again "
+        "near a threshold. The thresholds are for one host running the whole session; a "
+        "host running one site has more headroom (not measured)."
     )
     return 1 if verdict == NO else 0
 
@@ -595,7 +603,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--key-file", metavar="FILE", help=f"session key (or ${ENV_KEY})")
     p.add_argument(
         "--rt-priority",
-        type=int,
+        type=rt_priority_arg,
         default=DEFAULT_RT_PRIORITY,
         metavar="N",
         help="realtime: SCHED_FIFO priority of the processes' loop threads, if permitted "
@@ -612,20 +620,21 @@ def build_parser() -> argparse.ArgumentParser:
         description="Measure what a live session's dependability depends on here: the CPUs, "
         "SCHED_FIFO and /dev/cpu_dma_latency permissions, how fast this host runs the "
         "control code, and a bare 1 kHz loop paced as a site paces its control thread. "
-        "Exit code 0 when the host is ready or usable with caveats, 1 when a live session "
-        "here would degrade. Run it on each host of a two-host session, as the user that "
-        "runs the sites.",
+        "Exit code 0 when the host is ready or usable with caveats (marginal), 1 when a "
+        "live session here would degrade. Run it on each host of a two-host session, as the "
+        "user that runs the sites and in the same environment (limits, systemd unit). A "
+        "shared host varies from minute to minute: near a threshold, run it again.",
     )
     p.add_argument(
         "--seconds",
         type=float,
-        default=3.0,
+        default=10.0,
         metavar="S",
-        help="how long the bare 1 kHz loop runs (default: %(default)s)",
+        help="how long the bare 1 kHz loop runs, 1 or more (default: %(default)s)",
     )
     p.add_argument(
         "--rt-priority",
-        type=int,
+        type=rt_priority_arg,
         default=DEFAULT_RT_PRIORITY,
         metavar="N",
         help="the SCHED_FIFO priority the sites will use (default, as theirs: %(default)s)",

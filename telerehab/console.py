@@ -12,10 +12,10 @@ from rich.console import Console
 PIPE_WIDTH = 200
 
 
-def make_console() -> Console:
-    """A terminal's own width; anything else (a pipe, a log file) PIPE_WIDTH, unless $COLUMNS
-    says otherwise."""
+def make_console(pipe_width: int = PIPE_WIDTH) -> Console:
+    """A terminal's own width; anything else (a pipe, a log file) `pipe_width`, unless
+    $COLUMNS says otherwise."""
     term = Console()
     if term.is_terminal or "COLUMNS" in os.environ:
         return term
-    return Console(width=PIPE_WIDTH)
+    return Console(width=pipe_width)

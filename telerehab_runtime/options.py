@@ -21,6 +21,19 @@ ENV_RELAY_KEY = "TELEREHAB_RELAY_KEY"
 DEFAULT_RT_PRIORITY = 10
 
 
+def rt_priority_arg(text: str) -> int:
+    """argparse type of --rt-priority: 0 (the normal scheduler) or a SCHED_FIFO priority."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if not 0 <= value <= 99:
+        raise argparse.ArgumentTypeError(
+            f"must be 0 (off) or a SCHED_FIFO priority 1-99, not {value}"
+        )
+    return value
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class ProcessOptions:
     """How any telerehab process runs: its session, Zenoh endpoints, clock and outputs."""
@@ -185,7 +198,7 @@ def add_run_args(p: argparse.ArgumentParser, *, site: bool) -> None:
         )
     p.add_argument(
         "--rt-priority",
-        type=int,
+        type=rt_priority_arg,
         default=DEFAULT_RT_PRIORITY,
         metavar="N",
         help="realtime: run the 1 kHz loop thread in SCHED_FIFO at priority N where permitted "

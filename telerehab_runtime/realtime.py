@@ -139,17 +139,17 @@ MISS_WARN_RATE = 0.01
 
 
 def missed_deadlines_warning(
-    miss_rate: float | None, work_p99_us: dict[str, float], loops: str = "the control loops"
+    miss_rate: float | None, work_p99_us: dict[str, float], loop: str = "the worse control loop"
 ) -> str:
-    """One line for the end of a realtime run whose loops missed more than MISS_WARN_RATE
-    of their deadlines ("" otherwise): how many, the work per tick at p99 by process, and
-    what to run to see why."""
+    """One line for the end of a realtime run whose loop missed more than MISS_WARN_RATE
+    of its deadlines ("" otherwise): how many (a merged run's rate is its worse site's),
+    the work per tick at p99 by process, and what to run to see why."""
     if miss_rate is None or miss_rate <= MISS_WARN_RATE:
         return ""
     work = ", ".join(f"{role} {us:.0f} µs" for role, us in work_p99_us.items())
     return (
-        f"warning: {loops} missed {100 * miss_rate:.1f} % of the deadlines"
+        f"warning: {loop} missed {100 * miss_rate:.2f} % of its deadlines"
         + (f" (work per tick p99: {work})" if work else "")
         + ": this host did not keep the tick rate, so DEGRADED or HOLD ticks may be its "
-        "doing, not the link's; `telerehab check` measures what it keeps"
+        "doing, not the link's; run `telerehab check` to see whether it can"
     )

@@ -617,7 +617,7 @@ class Site:
         warning = missed_deadlines_warning(
             timing.get("deadline_miss_rate"),
             {self.role: timing["work_us"]["p99"]} if timing.get("work_us") else {},
-            loops="its control loop",
+            loop="its control loop",
         )
         if warning:
             log.warning("%s: %s", self.role, warning.removeprefix("warning: "))

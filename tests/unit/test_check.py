@@ -29,12 +29,13 @@ from telerehab_runtime.realtime import missed_deadlines_warning
 ROOT = os.geteuid() == 0
 
 
-def loop_summary(ticks: int, misses: int, jitter_p99: float = 5.0) -> dict:
+def loop_summary(ticks: int, misses: int, late_p99_us: float = 9.0) -> dict:
     return {
         "ticks": ticks,
+        "deadline_misses": misses,
         "deadline_miss_rate": misses / ticks,
-        "period_jitter_us": {"p50": 1.0, "p99": jitter_p99, "max": 40.0},
-        "wake_lateness_us": {"p50": 1.0, "p99": 9.0, "max": 3700.0},
+        "period_jitter_us": {"p50": 1.0, "p99": 998.0, "max": 3700.0},
+        "wake_lateness_us": {"p50": 1.0, "p99": late_p99_us, "max": 13_700.0},
     }
 
 
@@ -55,11 +56,19 @@ def test_engine_speed_verdicts(us: float, verdict: str) -> None:
     ("misses", "verdict"), [(0, OK), (3, OK), (4, MARGINAL), (30, MARGINAL), (31, NO), (105, NO)]
 )
 def test_bare_loop_verdicts(misses: int, verdict: str) -> None:
-    f = judge_loop(loop_summary(3000, misses, 1688.0), fifo=True)
+    f = judge_loop(loop_summary(3000, misses, 990.0), fifo=True)
     assert f.verdict == verdict
-    assert f.measured.startswith("3000 ticks in SCHED_FIFO: ")
-    assert f"{100 * misses / 3000:.2f} % missed" in f.measured
-    assert "jitter p99 1688 µs" in f.measured and "3.7 ms late" in f.measured
+    assert f.measured.startswith(f"3000 ticks in SCHED_FIFO: {misses} missed ")
+    assert f"({100 * misses / 3000:.2f} %)" in f.measured
+    # the wake-up lateness misses are made of, in µs below 10 ms (a 990 µs p99 is no "1.0 ms")
+    assert "late by 990 µs at p99, 13.7 ms at worst" in f.measured
+
+
+def test_a_loop_without_sched_fifo_points_at_the_refusal() -> None:
+    f = judge_loop(loop_summary(3000, 60), fifo=False)
+    assert f.measured.startswith("3000 ticks: 60 missed")
+    assert "ran without SCHED_FIFO: see above" in f.advice
+    assert "see above" not in judge_loop(loop_summary(3000, 60), fifo=True).advice
 
 
 def test_permission_verdicts_say_what_to_do() -> None:
@@ -109,7 +118,7 @@ def test_bare_loop_runs_as_a_site_does_where_permitted() -> None:
 
 def test_check_command_reports_every_finding_as_json() -> None:
     done = subprocess.run(
-        [sys.executable, "-m", "telerehab.cli", "check", "--seconds", "0.3", "--json"],
+        [sys.executable, "-m", "telerehab.cli", "check", "--seconds", "1", "--json"],
         capture_output=True, text=True, timeout=120,
     )  # fmt: skip
     assert done.returncode in (0, 1), done.stderr
@@ -117,7 +126,7 @@ def test_check_command_reports_every_finding_as_json() -> None:
     names = [f["name"] for f in report["findings"]]
     assert names == ["CPUs", "realtime scheduling", "CPU wake-up latency", "CPU speed",
                      "1 kHz loop"]  # fmt: skip
-    assert report["loop"]["ticks"] == 300
+    assert report["loop"]["ticks"] == 1000 and report["seconds"] == 1.0
     assert report["cpus"]["usable"] == len(os.sched_getaffinity(0))
     assert report["engine_us_per_tick"] > 1.0
     # the exit code follows the verdict, the verdict the worst finding
@@ -126,13 +135,31 @@ def test_check_command_reports_every_finding_as_json() -> None:
     assert done.returncode == (1 if report["verdict"] == NO else 0)
 
 
-def test_check_refuses_a_loop_of_no_length() -> None:
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--seconds", "0.5"], "--seconds must be 1 or more (got 0.5)"),
+        (["--rt-priority", "100"], "must be 0 (off) or a SCHED_FIFO priority 1-99, not 100"),
+        (["--rt-priority", "-3"], "must be 0 (off) or a SCHED_FIFO priority 1-99, not -3"),
+    ],
+)
+def test_check_refuses_what_it_cannot_judge(args: list[str], message: str) -> None:
     done = subprocess.run(
-        [sys.executable, "-m", "telerehab.cli", "check", "--seconds", "0"],
+        [sys.executable, "-m", "telerehab.cli", "check", *args],
         capture_output=True, text=True, timeout=60,
     )  # fmt: skip
     assert done.returncode == 2
-    assert "--seconds must be positive" in done.stderr
+    assert message in done.stderr
+
+
+def test_run_and_the_sites_refuse_a_priority_out_of_range() -> None:
+    for cmd in (["telerehab.cli", "run"], ["master_site"]):
+        done = subprocess.run(
+            [sys.executable, "-m", *cmd, "--rt-priority", "100"],
+            capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+        assert done.returncode == 2, cmd
+        assert "SCHED_FIFO priority 1-99, not 100" in done.stderr, cmd
 
 
 def test_missed_deadlines_warning_only_past_its_rate() -> None:
@@ -140,7 +167,7 @@ def test_missed_deadlines_warning_only_past_its_rate() -> None:
     assert missed_deadlines_warning(0.0009, {"master": 150.0}) == ""
     assert missed_deadlines_warning(0.01, {"master": 150.0}) == ""
     line = missed_deadlines_warning(0.19, {"master": 731.2, "slave": 1455.6})
-    assert line.startswith("warning: the control loops missed 19.0 % of the deadlines")
+    assert line.startswith("warning: the worse control loop missed 19.00 % of its deadlines")
     assert "master 731 µs, slave 1456 µs" in line and "telerehab check" in line
 
 
