@@ -11,7 +11,8 @@ Cases, each `--runs` times on this machine:
 - `run+hog`, `by-hand+hog`: the same beside a one-core CPU hog (a busy Python process).
 Baselines, measured in the same run:
 - a bare 1 kHz `Pacer` loop with no work and no Zenoh, alone for 3 s before each case
-  (`baseline`), the floor of this machine's timing;
+  (`baseline`), the floor of this machine's timing, and `telerehab check`'s verdict then
+  (its loop in SCHED_FIFO, 3 s);
 - the same loop as a probe *beside* every run (SCHED_FIFO where permitted, no spin: ~5 % of a
   CPU): when it wakes more than 1 ms late, the machine stalled. A site's deadline miss that
   overlaps a probe stall (±1 ms) is counted as the machine's; the rest as the stack's own;
@@ -391,6 +392,17 @@ def bare_pacer(seconds: float) -> dict[str, Any]:
     return {"miss_rate": s["deadline_miss_rate"], "jitter_p99_us": s["period_jitter_us"]["p99"]}
 
 
+def host_check(seconds: float) -> dict[str, Any]:
+    """`telerehab check --json` (its loop in SCHED_FIFO, as the sites' where permitted): the
+    verdict and the loop's miss rate."""
+    done = subprocess.run(
+        [sys.executable, "-m", "telerehab.cli", "check", "--json", "--seconds", str(seconds)],
+        cwd=REPO, capture_output=True, text=True,
+    )  # fmt: skip
+    report = json.loads(done.stdout)
+    return {"verdict": report["verdict"], "loop_miss_rate": report["loop"]["deadline_miss_rate"]}
+
+
 def summarise(
     case: str, runs: list[dict[str, Any]], base: dict[str, Any], h_ref: list[float]
 ) -> dict[str, Any]:
@@ -442,7 +454,9 @@ def summarise(
         f"machine stall: median {o['median']:.3f} worst {o['worst']:.3f}; the probe beside: "
         f"median {pr['median']:.3f} worst {pr['worst']:.3f} (bare loop alone "
         f"{100 * base['miss_rate']:.3f}; CPU speed {base['python_loop_ms']:.0f} ms per 10^6 "
-        f"loop iterations, the engine in process {base['engine_tick_us']:.0f} µs per tick)\n"
+        f"loop iterations, the engine in process {base['engine_tick_us']:.0f} µs per tick; "
+        f"telerehab check: {base['check']['verdict']}, its loop in SCHED_FIFO missed "
+        f"{100 * base['check']['loop_miss_rate']:.2f} %)\n"
         f"             jitter p99 µs median {out['jitter_p99_us']['median']:.0f} worst "
         f"{out['jitter_p99_us']['worst']:.0f} (bare loop {base['jitter_p99_us']:.1f}, ratio "
         f"{out['jitter_ratio_to_baseline']:.1f} to max(bare loop, 1 µs))  work p50 "
@@ -520,6 +534,7 @@ def main(argv: list[str] | None = None) -> int:
                 **bare_pacer(3.0),
                 "python_loop_ms": python_loop_ms(),
                 "engine_tick_us": engine_tick_us(),
+                "check": host_check(3.0),
             }
             runs = [
                 one_run(case, work / f"{case}-{i}", args.duration, RssWatch())
