@@ -1,9 +1,9 @@
 """`telerehab check`: can this host keep a live session's 1 kHz loops?
 
 A live session is only as dependable as the host under its loops: on the same 2-vCPU VM the
-defaults held RUN in every tick when the VM ran this code at full speed, and missed 19 % of
-their deadlines when it ran it 4.5x slower (docs/BENCHMARKS.md). This measures, in a few
-seconds and before a session, what decides it: the CPUs, whether the loops may run in
+defaults held RUN in every run when the VM ran this code at full speed, and missed 19-54 %
+of their deadlines when it ran it 4.5x slower (docs/BENCHMARKS.md). This measures, in ~12 s
+and before a session, what decides it: the CPUs, whether the loops may run in
 SCHED_FIFO and keep the CPUs awake, how fast this host runs the control code, and how a
 bare 1 kHz loop paced as a site paces keeps its deadlines here.
 
@@ -28,7 +28,7 @@ _RANK = {OK: 0, MARGINAL: 1, NO: 2}
 # session's targets held, and beyond which they failed, on a 2-vCPU VM (docs/BENCHMARKS.md):
 # at 42 µs every run stayed in RUN with work p99 < 200 µs and misses < 0.1 %; at 107-154 µs
 # no run held unplanned, but the loops missed ~1 % of their deadlines (work p99 200-330 µs);
-# at 193 µs they missed 19 % and the slave was DEGRADED 16 % of the run
+# at 181-193 µs they missed 19-54 %, and the slave was DEGRADED 16-45 % of the run
 ENGINE_OK_US = 80.0
 ENGINE_MARGINAL_US = 160.0
 # a bare loop's share of ticks that end after the next one is due: up to OK, a session's own

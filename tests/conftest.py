@@ -16,7 +16,7 @@ from typing import Any
 import pytest
 
 from common.config import Config
-from tests.host_probe import BASELINE_S, host_excuse
+from tests.host_probe import BASELINE_S, HostTimingError, host_excuse
 
 # (another probe script: the tests of these hooks)
 PROBE = Path(os.environ.get("TELEREHAB_HOST_PROBE") or Path(__file__).with_name("host_probe.py"))
@@ -63,14 +63,14 @@ def pytest_runtest_call(item: pytest.Item) -> Iterator[None]:
 
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]) -> Iterator[None]:
-    """A `host_timing` test that failed while the host stalled its probe: a skip that says
-    what the probe saw and what failed, not a failure of this project's code."""
+    """A `host_timing` test whose timing assertion (`host_assert`) failed while the host
+    stalled its probe: a skip that says what the probe saw and what failed."""
     outcome = yield
     report = outcome.get_result()
     if call.when != "call" or not report.failed or call.excinfo is None:
         return
-    if call.excinfo.errisinstance(pytest.skip.Exception):
-        return
+    if not call.excinfo.errisinstance(HostTimingError):
+        return  # a safety, count or exit-code failure stands whatever the host did
     excuse = host_excuse(*item.stash.get(PROBE_KEY, (None, None)))
     if excuse is None:
         return

@@ -10,8 +10,8 @@ counts, as the sites count their misses), the stalls longer than STALL_MS, the w
 Beside the test, the probe can be delayed by the test's own processes too: the kernel's RT
 throttling stops every SCHED_FIFO thread of a CPU once they took 95 % of it, which loops
 burning CPU would bring about on any host. Alone, before the test, only the host can delay
-it (a VM's vCPU taken away). So a failure is the host's only when the probe stalled alone
-*and* beside the test (`host_excuse`).
+it (a VM's vCPU taken away). So a timing failure (`host_assert`) is the host's only when
+the probe stalled alone *and* beside the test (`host_excuse`).
 
 Usage: python tests/host_probe.py   (prints "probe-ready" once running)
 """
@@ -40,6 +40,19 @@ BASELINE_S = 1.0
 # scheduler (docs/BENCHMARKS.md); a starved one's in SCHED_FIFO, alone, in 5-11 %.
 EXCUSE_LATE_SHARE = 0.01
 EXCUSE_STALL_MS = 20.0
+
+
+class HostTimingError(AssertionError):
+    """A failed timing assertion of a `host_timing` test (`host_assert`): the one kind of
+    failure a stalled host can excuse. A safety, count or exit-code assertion in the same
+    test stays a plain `assert`, and its failure always stands."""
+
+
+def host_assert(ok: Any, message: str) -> None:
+    """Assert something a host that takes the CPUs can break by itself: a wall-clock bound,
+    a hold the sites' own stalls do not explain, a link that did not come back in time."""
+    if not ok:
+        raise HostTimingError(message)
 
 
 def stalled(report: dict[str, Any] | None) -> bool:

@@ -40,6 +40,7 @@ from telerehab_runtime.security import (
 from telerehab_runtime.session import Member
 from telerehab_runtime.tracefile import read_trace
 from telerehab_runtime.transport import ZenohOptions, open_session, wait_matching
+from tests.host_probe import host_assert
 from tests.strategies import anything
 from tests.support import (
     Processes,
@@ -201,7 +202,10 @@ def test_a_peer_without_keys_changes_nothing(procs: Processes, tmp_path: Path, c
     s = read_trace(tmp_path / "slave" / "slave")
     seq, k = s.column("master_seq").to_numpy(), np.arange(s.num_rows)
     lag = (k - seq)[seq >= 0]
-    assert len(lag) > 0.9 * total and abs(np.median(lag)) < 50, np.median(lag)
+    host_assert(
+        len(lag) > 0.9 * total and abs(np.median(lag)) < 50,
+        f"{len(lag)} of {total} ticks applied a sample, the median {np.median(lag)} ticks old",
+    )
     misses = max(
         site_json(tmp_path, r)["timing"]["deadline_miss_rate"] for r in ("master", "slave")
     )

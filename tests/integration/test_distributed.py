@@ -15,6 +15,7 @@ import pytest
 
 from telerehab.engine import run_inproc
 from telerehab_runtime.files import load_config
+from tests.host_probe import host_assert
 from tests.support import (
     Processes,
     assert_same_as_inproc,
@@ -244,7 +245,9 @@ def test_realtime_run_paces_at_1_kHz_and_reports_timing(procs: Processes, tmp_pa
         timing = site["timing"]
         assert site["ticks"] == 1000 and site["completed"]
         assert timing["ticks"] == 1000
-        assert timing["period_jitter_us"]["p50"] < 1000
+        host_assert(
+            timing["period_jitter_us"]["p50"] < 1000, f"jitter {timing['period_jitter_us']}"
+        )
         # the tick times on disk, an independent record: the deadlines 1 ms apart, no tick
         # starts before its deadline, and 1000 ticks span about a second of wall time:
         # neither a free-running loop (far less) nor a 100 Hz one (ten times more). Tick 0
@@ -255,7 +258,7 @@ def test_realtime_run_paces_at_1_kHz_and_reports_timing(procs: Processes, tmp_pa
         assert np.all(np.diff(deadline) == 1_000_000)
         assert np.all(start >= deadline)
         span_s = (start[-1] - start[0]) * 1e-9
-        assert 0.99 <= span_s <= 1.2, span_s
+        host_assert(0.99 <= span_s <= 1.2, f"1000 ticks in {span_s} s")
         missed = ticks.column("end_ns").to_numpy() > ticks.column("deadline_ns").to_numpy() + 1e6
         assert timing["deadline_misses"] == int(missed.sum())
     # the master's samples flow: the first within the first half of the run (101 ms after
@@ -263,10 +266,10 @@ def test_realtime_run_paces_at_1_kHz_and_reports_timing(procs: Processes, tmp_pa
     # first samples would give a handful)
     slave_seq = site_table(tmp_path, "slave")["master_seq"]
     got = np.flatnonzero(slave_seq >= 0)
-    assert got.size and got[0] < 500, f"first master sample at tick {got[:1]}"
+    host_assert(got.size and got[0] < 500, f"first master sample at tick {got[:1]}")
     seq = slave_seq[got[0] :]
     samples = np.unique(seq).size
-    assert samples > 0.5 * seq.size, f"{samples} samples in {seq.size}"
+    host_assert(samples > 0.5 * seq.size, f"{samples} samples in {seq.size}")
 
 
 def test_direct_lockstep_without_relay_is_bit_identical(procs: Processes, tmp_path: Path) -> None:

@@ -30,6 +30,7 @@ from common.config import SafetyConfig
 from common.protocol import SAFETY_STATES, Keys
 from telerehab_runtime.tracefile import read_trace
 from telerehab_runtime.transport import ZenohOptions, open_session
+from tests.host_probe import host_assert
 from tests.support import Process, Processes, common_args, free_port, timing_a_fault
 
 # multiprocess runs of a few seconds each
@@ -153,7 +154,7 @@ def first_hold(tmp: Path, s: dict[str, np.ndarray], after: int) -> tuple[int, in
     fresh = fresh_ticks(s)
     last_fresh = {h: int(fresh[fresh < h].max()) for h in hold_onsets(s)}
     before = [h for h in hold_onsets(s, stalls) if last_fresh[h] < after]
-    assert not before, f"held at ticks {before}, before the fault; site loop stalls {stalls}"
+    host_assert(not before, f"held at ticks {before}, before the fault; site loop stalls {stalls}")
     holds = [h for h, last in last_fresh.items() if last >= after]
     assert holds, f"the slave never held; site loop stalls {stalls}"
     return last_fresh[holds[0]], holds[0]
@@ -163,9 +164,9 @@ def resume_after(s: dict[str, np.ndarray], hold: int) -> tuple[int, int]:
     """(first tick with a fresh master sample after the hold, first RUN tick after it)."""
     fresh = fresh_ticks(s)
     back = fresh[fresh > hold]
-    assert back.size, "the link never came back"
+    host_assert(back.size, "the link never came back")
     after = np.flatnonzero(s["safety"][hold:] == RUN)
-    assert after.size, "the slave never resumed"
+    host_assert(after.size, "the slave never resumed")
     return int(back[0]), hold + int(after[0])
 
 
@@ -262,8 +263,8 @@ def test_relay_frozen_for_50_ms_rides_through(
     # not yet taken when the relay froze: 31 ms seen on a VM whose bare 1 kHz loop missed 6 %
     # of its ticks (the freeze itself is timed in SCHED_FIFO: 50 ms)
     assert gap >= 20, f"longest link gap {gap} ms: the stall was not seen"
-    assert gap < WATCHDOG_TICKS, f"longest link gap {gap} ms; site loop stalls {stalls}"
-    assert not hold_onsets(s, stalls), f"held; site loop stalls {stalls}"
+    host_assert(gap < WATCHDOG_TICKS, f"longest link gap {gap} ms; site loop stalls {stalls}")
+    host_assert(not hold_onsets(s, stalls), f"held; site loop stalls {stalls}")
 
 
 @pytest.mark.parametrize("role", ["netem", "master"])
@@ -287,14 +288,14 @@ def test_frozen_past_the_watchdog_holds_then_resumes_within_300_ms(
     fresh, hold = first_hold(tmp_path, s, after=2000)
     assert hold - fresh == WATCHDOG_TICKS + 1
     back, resumed = resume_after(s, hold)
-    assert resumed - back <= RESUME_WITHIN, f"RUN {resumed - back} ms after the link was back"
+    host_assert(resumed - back <= RESUME_WITHIN, f"RUN {resumed - back} ms after the link was back")
     # and the link itself fresh again soon after SIGCONT: the relay (or the master) first
     # works off what queued up in its sockets during the freeze, 24-75 ms on a slow VM; when
     # the slave's tick `back` began, on its own clock (a tick estimated from its statuses
     # was off by up to 170 ms on a slow VM)
     began = read_trace(tmp_path / "slave" / "slave_timing").column("start_ns").to_numpy()
     back_ms = (int(began[back]) - cont_ns) / 1e6
-    assert back_ms <= LINK_BACK_WITHIN, f"link fresh {back_ms:.0f} ms after SIGCONT"
+    host_assert(back_ms <= LINK_BACK_WITHIN, f"link fresh {back_ms:.0f} ms after SIGCONT")
 
 
 def test_relay_frozen_for_2_s_then_a_burst(procs: Processes, tmp_path: Path, watch_factory) -> None:
@@ -312,7 +313,7 @@ def test_relay_frozen_for_2_s_then_a_burst(procs: Processes, tmp_path: Path, wat
     assert hold - fresh == WATCHDOG_TICKS + 1
     back, resumed = resume_after(s, hold)
     assert resumed - hold > 1500  # held through the freeze
-    assert resumed - back <= RESUME_WITHIN
+    host_assert(resumed - back <= RESUME_WITHIN, f"RUN {resumed - back} ms after the link was back")
     # the stale burst after SIGCONT was never applied backwards in time
     applied = s["master_seq"][s["master_seq"] >= 0]
     assert np.all(np.diff(applied) >= 0)
@@ -333,7 +334,7 @@ def test_master_restarted_mid_run(procs: Processes, tmp_path: Path, watch_factor
     fresh, hold = first_hold(tmp_path, s, after=1500)
     assert hold - fresh == WATCHDOG_TICKS + 1
     back, resumed = resume_after(s, hold)
-    assert resumed - back <= RESUME_WITHIN, "the pair did not resume with the new master"
+    host_assert(resumed - back <= RESUME_WITHIN, "the pair did not resume with the new master")
     # after the restart the slave applies the new master's ticks, which start again at 0
     assert s["master_seq"][resumed] < 1500
     site = json.loads((tmp_path / "slave" / "slave.json").read_text())

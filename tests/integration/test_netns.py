@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.host_probe import host_assert
 from tests.support import Processes, assert_same_as_inproc, common_args
 
 pytestmark = [pytest.mark.integration, pytest.mark.netns, pytest.mark.slow]
@@ -97,6 +98,7 @@ def test_direct_two_hosts_master_connects_to_the_slave(
     slave_json = json.loads((tmp_path / "slave" / "slave.json").read_text())
     assert slave_json["inbox"]["accepted"] > 900
     lat = slave_json["inbox"]["latency_ms"]
-    assert 0 < lat["p50"] < 5  # a real link, sub-millisecond to a few ms
+    assert lat["p50"] > 0
+    host_assert(lat["p50"] < 5, f"latency p50 {lat['p50']} ms")  # a real link: < 1 to a few ms
     master_json = json.loads((tmp_path / "master" / "master.json").read_text())
     assert np.isfinite(master_json["timing"]["deadline_miss_rate"])

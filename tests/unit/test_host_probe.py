@@ -86,10 +86,15 @@ for _ in range(2):  # the window alone, then the one beside the test
 
 INNER = """
 import pytest
+from tests.host_probe import host_assert
 
 @pytest.mark.host_timing
 def test_marked_fails():
-    assert 1 == 2, "the link gap was 130 ms"
+    host_assert(1 == 2, "the link gap was 130 ms")
+
+@pytest.mark.host_timing
+def test_marked_fails_a_safety_check():
+    assert 31.0 <= 30.0, "contact force above the limit"
 
 @pytest.mark.host_timing
 def test_marked_passes():
@@ -118,13 +123,15 @@ def run_inner(
     return pytester.runpytest_subprocess("-ra", "--strict-markers")
 
 
-def test_a_stalled_host_turns_only_a_marked_failure_into_a_skip(
+def test_a_stalled_host_turns_only_a_marked_timing_failure_into_a_skip(
     pytester: pytest.Pytester, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     result = run_inner(pytester, monkeypatch, report(late=700, max_late_ms=70.0))
-    result.assert_outcomes(passed=1, failed=1, skipped=2)
+    result.assert_outcomes(passed=1, failed=2, skipped=2)
     out = result.stdout.str()
     assert "FAILED test_inner.py::test_unmarked_fails" in out
+    # a plain assert in a host_timing test (a safety check) stands whatever the host did
+    assert "FAILED test_inner.py::test_marked_fails_a_safety_check" in out
     assert "the host stalls a bare 1 kHz loop in SCHED_FIFO: alone before the test" in out
     assert "the failure: the link gap was 130 ms" in out
 
@@ -133,5 +140,5 @@ def test_a_quiet_host_leaves_the_failure_a_failure(
     pytester: pytest.Pytester, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     result = run_inner(pytester, monkeypatch, report(late=3, max_late_ms=1.2))
-    result.assert_outcomes(passed=1, failed=2, skipped=1)
+    result.assert_outcomes(passed=1, failed=3, skipped=1)
     assert "FAILED test_inner.py::test_marked_fails" in result.stdout.str()
