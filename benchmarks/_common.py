@@ -429,17 +429,9 @@ def engine_tick_us() -> float:
     read fast while the engine runs 3x slower (42 µs a tick on a quiet VM of this kind,
     130-160 µs on 2026-12-16 at 18:25, with the loop at 65 ms): neighbours on the host
     presumably take the caches, which a 10^6-iteration loop does not need."""
-    from telerehab.engine import run_inproc
-    from telerehab_runtime.files import load_config, load_trajectory
+    from telerehab.check import engine_us_per_tick
 
-    cfg = load_config(None, ["run.duration_s=2.0"])
-    trajectory = load_trajectory(cfg)
-    best = float("inf")
-    for _ in range(3):
-        t = time.perf_counter()
-        run_inproc(cfg, trajectory)
-        best = min(best, time.perf_counter() - t)
-    return 1e6 * best / cfg.run.n_ticks
+    return engine_us_per_tick(seconds=2.0, repeats=3)
 
 
 def _proc_table() -> dict[int, tuple[int, int, int, int, str]]:

@@ -13,6 +13,9 @@ burning CPU would bring about on any host. Alone, before the test, only the host
 it (a VM's vCPU taken away). So a timing failure (`host_assert`) is the host's only when
 the probe stalled alone *and* beside the test (`host_excuse`).
 
+It paces itself rather than use `telerehab_runtime.clock.Pacer`: what judges the host must
+not share the code under test (nor import numpy, ~0.4 s at each test's start on a slow VM).
+
 Usage: python tests/host_probe.py   (prints "probe-ready" once running)
 """
 
