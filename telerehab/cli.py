@@ -140,10 +140,35 @@ def _cmd_run(args: argparse.Namespace) -> int:
     warning = timing_warning(timing)
     if warning:
         console.print(warning, style="yellow", highlight=False)
+    warning = recording_warning(metrics["run"].get("viewer_bridge"))
+    if warning:
+        console.print(warning, style="yellow", highlight=False)
     if metrics["run"].get("interrupted"):
         console.print("interrupted: the processes were stopped cleanly, outputs are complete")
         return 130
     return 0
+
+
+def recording_warning(bridge: dict[str, Any] | None) -> str:
+    """The end-of-run warning of a live run whose recording lacks telemetry batches, from
+    the viewer bridge's summary ("" when it holds them all)."""
+    if not bridge:
+        return ""
+    parts = []
+    for what, key in (("dropped by the bridge, which fell behind", "behind"),
+                      ("lost on the way", "gaps")):  # fmt: skip
+        counts = {role: n for role, n in (bridge.get(key) or {}).items() if n}
+        if counts:
+            per = ", ".join(f"{role} {n}" for role, n in sorted(counts.items()))
+            parts.append(f"{sum(counts.values())} {what} ({per})")
+    if not parts:
+        return ""
+    return (
+        "warning: the Rerun recording lacks some of the telemetry (batches of trace rows): "
+        + "; ".join(parts)
+        + ". The traces, metrics and figures hold every row; `telerehab viz` on a host "
+        "with CPU to spare records whole"
+    )
 
 
 def timing_warning(timing: dict[str, Any]) -> str:

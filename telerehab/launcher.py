@@ -35,7 +35,8 @@ VIZ = "viz"
 # (its linger of 1 s, then the last batches logged and the recording closed) [s]
 BRIDGE_GRACE_S = 5.0
 # how long it may take after a SIGTERM (the final batches waited for, what it still holds
-# logged: at most MAX_QUEUE batches) before it is killed [s]
+# logged) before it is killed [s]; saving, how long its recording may go without growing
+# (a bridge that fell far behind logs what waited on disk for longer than this)
 BRIDGE_STOP_S = 60.0
 
 
@@ -279,18 +280,42 @@ class Launch:
             if bridge.popen.poll() is None:
                 bridge.popen.send_signal(signal.SIGTERM)
             stop_s = BRIDGE_STOP_S if timeout_s is None else timeout_s
-            try:
-                codes[VIZ] = bridge.popen.wait(stop_s)
-            except subprocess.TimeoutExpired:
+            code = self._wait_bridge(bridge, stop_s)
+            if code is None:
                 log.error(
-                    "the viewer bridge did not end within %g s of SIGTERM; killed it (its "
+                    "the viewer bridge did not end within %g s of SIGTERM%s; killed it (its "
                     "recording may lack the last rows; see %s)",
                     stop_s,
+                    " with its recording still growing" if self._recording_size() else "",
                     bridge.log_path,
                 )
                 bridge.popen.kill()
-                codes[VIZ] = bridge.popen.wait()
+                code = bridge.popen.wait()
+            codes[VIZ] = code
         return codes
+
+    def _recording_size(self) -> int:
+        """The size of the recording the bridge saves [bytes] (0: none, or not saving)."""
+        path = self.rerun.path if self.rerun.mode == "save" else None
+        try:
+            return path.stat().st_size if path is not None else 0
+        except OSError:
+            return 0
+
+    def _wait_bridge(self, bridge: Proc, stop_s: float) -> int | None:
+        """Its exit code, once it ends; None when it has not within `stop_s`, or (saving)
+        when its recording has not grown for `stop_s`."""
+        size, since = self._recording_size(), time.monotonic()
+        while True:
+            try:
+                return bridge.popen.wait(min(1.0, stop_s))
+            except subprocess.TimeoutExpired:
+                pass
+            now, grown = time.monotonic(), self._recording_size()
+            if grown > size:
+                size, since = grown, now
+            if now - since >= stop_s:
+                return None
 
     def finish_recording(self) -> str | None:
         """The run's recording: the bridge's (live runs), or one made from the merged traces
@@ -309,6 +334,22 @@ class Launch:
             save_blueprint(self.rerun.path.with_suffix(".rbl"), kind)
             return str(self.rerun.path)
         return self._record_from_traces()
+
+    def bridge_summary(self) -> dict[str, Any] | None:
+        """What the viewer bridge said it logged (its last line), None without one."""
+        import json
+
+        from telerehab.viz.bridge import SUMMARY_PREFIX
+
+        bridge = self.procs.get(VIZ)
+        for line in reversed(bridge.lines if bridge is not None else []):
+            if line.startswith(SUMMARY_PREFIX):
+                try:
+                    summary = json.loads(line[len(SUMMARY_PREFIX) :])
+                except ValueError:
+                    return None
+                return summary if isinstance(summary, dict) else None
+        return None
 
     def _record_from_traces(self) -> str | None:
         import json
@@ -454,6 +495,7 @@ def launch_run(
             flush=True,
         )
     recording = launch.finish_recording()
+    bridge = launch.bridge_summary()
     info = {
         "transport": "zenoh",
         "clock": opts.clock,
@@ -463,6 +505,11 @@ def launch_run(
         "interrupted": interrupted,
         "run_id": launch.run_id,
         "recording": recording,
+        # what the viewer bridge logged into it, per sender (batches of rows; "behind":
+        # dropped unlogged, "gaps": lost on the way); None without a bridge
+        "viewer_bridge": None
+        if bridge is None
+        else {k: bridge.get(k) for k in ("batches", "rows", "gaps", "behind", "spilled")},
         "launched_mono_ns": launched_mono_ns,
         **(run_info or {}),
     }

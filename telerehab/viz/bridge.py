@@ -11,6 +11,7 @@ default (saving OUT/run.rrd); on two hosts, start it wherever the viewer is:
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import queue
 import threading
@@ -35,6 +36,7 @@ from common.protocol import (
     encode_sync_reply,
 )
 from common.trajectory import patient_rest_point
+from telerehab.viz.spill import SpillQueue
 from telerehab_runtime.files import load_trajectory
 from telerehab_runtime.lockstep import StopFlag
 from telerehab_runtime.session import Member
@@ -59,14 +61,20 @@ LOG_PERIOD_S = 0.1
 SAVE_LOG_ROWS = 1000
 SAVE_LOG_PERIOD_S = 1.0
 SITES = ("master", "slave")
-# the most batches waiting to be logged: ~10 s of both sites' telemetry (~9 kB a batch, ~18
-# MB). A bridge short of CPU falls behind (on a VM running at a third of its speed: 5 700
-# batches in the first 30 s of a run, 8 000 and more in a 10-minute one, +52 to +128 MB,
-# until it caught up); past this it drops the oldest, counted, so that its memory stays
-# bounded and what it shows stays current. The sites' trace files hold every row.
+# the most batches waiting in memory to be logged: ~10 s of both sites' telemetry (~9 kB a
+# batch, ~18 MB). A bridge short of CPU falls behind (on a VM running at a third of its speed:
+# 5 700 batches in the first 30 s of a run, 8 000 and more in a 10-minute one, until it caught
+# up). Saving a recording, it keeps the newer ones in a temporary file beside it, up to
+# MAX_SPILL_BYTES, and logs them in order once it has caught up, so that the file holds the
+# whole run; showing a viewer, it drops the oldest, so that what it shows stays current. Both
+# count what they do ("spilled", "behind"); the sites' trace files hold every row anyway.
 MAX_QUEUE = 2048
+# the spill file's limit [bytes]: ~10 minutes of both sites' telemetry
+MAX_SPILL_BYTES = 1 << 30
 # rejected payloads described in the summary (key, size, reason; the first ones)
 MAX_REJECTED_EXAMPLES = 5
+# how the bridge's last line, its summary as JSON, starts
+SUMMARY_PREFIX = "telerehab-viz summary: "
 
 
 class Bridge:
@@ -96,9 +104,14 @@ class Bridge:
         self._energy: Any = None
         self._last_row_t: dict[str, float] = {}
         self._last_safety: float | None = None
-        # a queue.Queue: CPython 3.11's SimpleQueue.get(timeout=...) waits forever once a
-        # signal handler has run past its deadline (a SIGTERM then never ends the bridge)
-        self._queue: queue.Queue[Telemetry] = queue.Queue()
+        # (a Condition's wait, as in queue.Queue: CPython 3.11's SimpleQueue.get(timeout=...)
+        # waits forever once a signal handler has run past its deadline)
+        self._queue: SpillQueue[Telemetry] = SpillQueue(
+            MAX_QUEUE,
+            load=lambda payload: decode(payload, Telemetry),
+            spill_dir=spec.path.parent if saved and spec.path is not None else None,
+            max_spill_bytes=MAX_SPILL_BYTES,
+        )
         # which batches are held (queued or logged) per (sender, boot): duplicates are
         # dropped, and telemetry_sync tells a leaving site what to send again
         self._held: dict[tuple[str, int], SeqWindow] = {}
@@ -117,8 +130,11 @@ class Bridge:
         self._last_log: dict[str, float] = {}
         # the longest the queue of batches waiting to be logged got (falling behind shows here)
         self.max_queue = 0
-        # per sender: batches dropped unlogged, the oldest first, while the queue was full
+        # per sender: batches dropped unlogged while the queue was full (with a viewer, the
+        # oldest; saving, those past the spill file's limit)
         self.behind: Counter[str] = Counter()
+        # per sender: batches that waited in the spill file (logged, later)
+        self.spilled: Counter[str] = Counter()
 
     def _open_recording(self) -> None:
         """The Rerun side, once the bridge has joined the session: Rerun takes ~1 s of CPU to
@@ -166,22 +182,25 @@ class Bridge:
             elif not window.take(batch.seq):
                 self.duplicates[batch.role] += 1  # sent again at the sync, yet not lost
                 return
-        self._queue.put(batch)
-        size = self._queue.qsize()
-        if size > MAX_QUEUE:
-            try:
-                oldest = self._queue.get_nowait()
-            except queue.Empty:  # the logging thread took it meanwhile
-                pass
-            else:
-                if not self.behind:
-                    log.warning(
-                        "telerehab-viz: %d batches behind; dropping the oldest unlogged (the "
-                        "sites' trace files are complete)",
-                        size,
-                    )
-                self.behind[oldest.role] += 1
-        self.max_queue = max(self.max_queue, size)
+        spilled, left_out = self._queue.put(batch, payload)
+        if spilled:
+            if not self.spilled:
+                log.info(
+                    "telerehab-viz: %d batches behind; the newer ones wait on disk beside the "
+                    "recording (logged once the bridge has caught up)",
+                    MAX_QUEUE,
+                )
+            self.spilled[batch.role] += 1
+        if left_out is not None:
+            if not self.behind:
+                log.warning(
+                    "telerehab-viz: %d batches behind; dropping %s unlogged (the sites' trace "
+                    "files are complete)",
+                    self._queue.qsize(),
+                    "the newest, the spill file is full" if left_out is batch else "the oldest",
+                )
+            self.behind[left_out.role] += 1
+        self.max_queue = max(self.max_queue, self._queue.qsize())
 
     def _reject(self, key: str, payload: bytes, exc: ProtocolError) -> None:
         """Count a payload that is not a valid batch (dropped, never logged); describe the
@@ -241,6 +260,7 @@ class Bridge:
             member.leave()
         if self.viz is not None:
             self.viz.close()
+        self._queue.close()
         summary = {
             "batches": dict(self.batches),
             "rows": dict(self.rows),
@@ -250,12 +270,17 @@ class Bridge:
             "gaps": self.gaps(),
             "duplicates": dict(self.duplicates),
             "max_queue": self.max_queue,
-            # batches dropped unlogged because the bridge was MAX_QUEUE batches behind
+            # batches dropped unlogged because the bridge was MAX_QUEUE batches behind (and,
+            # saving, its spill file full)
             "behind": dict(self.behind),
+            # batches that waited on disk because it was behind, logged later
+            "spilled": dict(self.spilled),
+            "spill_file_max_bytes": self._queue.max_spill_bytes_used,
             # rows left out of the live E(t): their other site's batch never came
             "energy_unpaired": self._energy.unpaired if self._energy is not None else 0,
         }
-        print(f"telerehab-viz: {summary}", flush=True)
+        # one JSON line (the launcher reads it back from the bridge's output)
+        print(f"{SUMMARY_PREFIX}{json.dumps(summary)}", flush=True)
         return summary
 
     def gaps(self) -> dict[str, int]:

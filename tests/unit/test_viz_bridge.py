@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -126,8 +127,9 @@ def test_a_bridge_that_falls_behind_drops_the_oldest_and_counts_them(
         batch = _batch(role, k // 2, 10 * (k // 2), MASTER_COLUMNS, 10)
         b._on_sample(FakeSample(encode(batch)))  # type: ignore[arg-type]
     assert b._queue.qsize() == 50
-    assert b.max_queue == 51
+    assert b.max_queue == 50
     assert b.behind == {"master": 40, "slave": 40}
+    assert b.spilled == {}
     logged: dict[str, list[float]] = {"master": [], "slave": []}
     b.viz.log_rows = lambda source, cols: logged[source].extend(cols["t_s"])
     b._drain(timeout_s=0.0)
@@ -136,6 +138,33 @@ def test_a_bridge_that_falls_behind_drops_the_oldest_and_counts_them(
     for t in logged.values():  # batches 40-64 of each: ticks 400-649, in order
         assert np.allclose(t, np.arange(400, 650) * 1e-3)
     assert b.gaps() == {}  # they arrived: the sync does not ask for them again
+
+
+def test_a_bridge_that_saves_and_falls_behind_spills_to_disk_and_logs_every_row_in_order(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    """The same 130 batches at a queue of 50, saving a recording: the 80 past the queue wait
+    in a file beside it, none is dropped, and every row is logged, in the order it came."""
+    monkeypatch.setattr(bridge_mod, "MAX_QUEUE", 50)
+    clock = [0.0]
+    b = _bridge(f"save={tmp_path / 'run.rrd'}", monkeypatch, clock)
+    for k in range(130):
+        role = "master" if k % 2 == 0 else "slave"
+        batch = _batch(role, k // 2, 10 * (k // 2), MASTER_COLUMNS, 10)
+        b._on_sample(FakeSample(encode(batch)))  # type: ignore[arg-type]
+    assert b._queue.qsize() == 130
+    assert b._queue.on_disk == 80
+    assert b.behind == {}
+    assert b.spilled == {"master": 40, "slave": 40}
+    # the file is unlinked: nothing of it shows beside the recording
+    assert list(tmp_path.iterdir()) == []
+    logged: dict[str, list[float]] = {"master": [], "slave": []}
+    b.viz.log_rows = lambda source, cols: logged[source].extend(cols["t_s"])
+    b._drain(timeout_s=0.0)
+    b._log_all()
+    assert b.rows == {"master": 650, "slave": 650}
+    for t in logged.values():  # every batch of each: ticks 0-649, in order
+        assert np.array_equal(t, np.arange(650) * 1e-3)
 
 
 def test_a_payload_that_is_no_batch_is_dropped_counted_and_described(
@@ -158,3 +187,35 @@ def test_a_payload_that_is_no_batch_is_dropped_counted_and_described(
     assert len(b.rejected_examples) == 3
     warned = [r.getMessage() for r in caplog.records if "dropped a telemetry" in r.getMessage()]
     assert len(warned) == 1 and "telemetry/slave" in warned[0]
+
+
+def test_a_run_says_when_its_recording_lacks_batches_and_stays_quiet_when_it_holds_them() -> None:
+    from telerehab.cli import recording_warning
+
+    whole = {"batches": {"master": 1000}, "behind": {}, "gaps": {}, "spilled": {"master": 80}}
+    assert recording_warning(whole) == ""
+    assert recording_warning(None) == ""  # no bridge (lockstep, --rerun off)
+    assert recording_warning({**whole, "behind": {"master": 0}}) == ""
+    text = recording_warning({**whole, "behind": {"slave": 20, "master": 20}, "gaps": {"slave": 1}})
+    assert "40 dropped by the bridge, which fell behind (master 20, slave 20)" in text
+    assert "1 lost on the way (slave 1)" in text
+
+
+def test_the_launcher_reads_the_bridge_summary_from_its_last_line() -> None:
+    import json
+    import subprocess
+
+    from telerehab.launcher import VIZ, Launch, Proc
+    from telerehab.viz.bridge import SUMMARY_PREFIX
+
+    summary = {"batches": {"master": 3}, "behind": {"master": 1}}
+    launch = Launch.__new__(Launch)
+    popen = subprocess.Popen(["true"])
+    popen.wait()
+    proc = Proc(VIZ, popen, Path("viz.log"))
+    launch.procs = {VIZ: proc}
+    assert launch.bridge_summary() is None
+    proc.lines += ["telerehab-ready role=viz", SUMMARY_PREFIX + json.dumps(summary), "bye"]
+    assert launch.bridge_summary() == summary
+    proc.lines.append(SUMMARY_PREFIX + "{not json")
+    assert launch.bridge_summary() is None
