@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +27,10 @@ logger = logging.getLogger(__name__)
 # [in] figure size and [dpi] resolution: 960 x 720 px
 FIGSIZE_IN = (8.0, 6.0)
 DPI = 120
+# the most processes that draw a run's figures (make_figures): on two CPUs, two took 7.2-7.4 s
+# where one took 11.3-12.7 s (a 10 s run's traces, a slow VM; the helper's start-up, ~1 s,
+# overlaps the drawing here)
+MAX_PROCESSES = 4
 # points per plotted line; longer runs are reduced to a min/max envelope so spikes survive
 MAX_POINTS = 20_000
 # [s] the initial transient: zoom panels show it, clipped axes leave it off scale
@@ -707,7 +712,12 @@ def _fig12_joint(cols: dict[str, Array], suffix: str) -> Figure:
 
 
 def make_figures(
-    table: pa.Table, out_dir: Path, *, H_true: tuple[float, float], title_suffix: str = ""
+    table: pa.Table,
+    out_dir: Path,
+    *,
+    H_true: tuple[float, float],
+    title_suffix: str = "",
+    processes: int | None = None,
 ) -> list[Path]:
     """Write the paper's Figs. 3–11 as PNGs into `out_dir` (created) and return their paths.
 
@@ -715,29 +725,121 @@ def make_figures(
     the slave's true inertia per task axis [kg], `title_suffix` is appended to every title
     (e.g. " — delay 50 ms"). Raises TraceColumnError (a KeyError) naming any missing column,
     ValueError for an unusable table or H_true. Uses the Agg canvas only, no pyplot state.
+
+    The figures are drawn by up to `processes` processes, this one included (None: one per
+    usable CPU, up to MAX_PROCESSES; 1: all here): each takes ~1 s of CPU, most of it
+    matplotlib's text layout, and the PNGs are the same whoever draws them.
     """
     traces = _load(table)
     H = _check_H_true(H_true)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    paths: list[Path] = []
-    for name, build in _BUILDERS:
-        fig = build(traces, H, title_suffix)
+    joint = _joint_traces(table)
+    names = [name for name, _ in _BUILDERS] + ([JOINT_FIGURE] if joint is not None else [])
+    n = _processes(processes, len(names))
+    # figure i is drawn by process i mod n: this one draws share 0 while the others start
+    shares = [names[i::n] for i in range(n)]
+    if n == 1:
+        _draw(shares[0], traces, H, title_suffix, joint, out_dir)
+    else:
+        _draw_with_helpers(shares, table, traces, H, title_suffix, joint, out_dir)
+    paths = [out_dir / name for name in names]
+    logger.info("wrote %d figures to %s", len(paths), out_dir)
+    return paths
+
+
+def _processes(asked: int | None, figures: int) -> int:
+    """How many processes draw `figures` figures (see make_figures)."""
+    if asked is not None:
+        if asked < 1:
+            raise ValueError(f"processes must be at least 1, got {asked}")
+        return min(asked, figures)
+    return max(1, min(len(os.sched_getaffinity(0)), MAX_PROCESSES, figures))
+
+
+def _draw_with_helpers(
+    shares: Sequence[Sequence[str]],
+    table: pa.Table,
+    traces: _Traces,
+    H: tuple[float, float],
+    suffix: str,
+    joint: dict[str, Array] | None,
+    out_dir: Path,
+) -> None:
+    """Share 0 drawn here, each other share by a `python -m telerehab.figures` of its own.
+
+    Plain child processes, not multiprocessing's: those re-import the caller's main module
+    (a script without a main guard, or one read from stdin, would break them), and forked
+    ones would inherit the caller's threads' locks. The traces reach them as an Arrow file.
+    """
+    import subprocess
+    import sys
+    import tempfile
+
+    with (
+        tempfile.NamedTemporaryFile(
+            dir=out_dir, prefix=".traces-", suffix=".arrow", delete=False
+        ) as file,
+        pa.ipc.new_file(file, table.schema) as writer,
+    ):
+        writer.write_table(table)
+    helpers = []
+    try:
+        for share in shares[1:]:
+            cmd = [sys.executable, "-m", "telerehab.figures", file.name, str(out_dir),
+                   repr(H[0]), repr(H[1]), suffix, *share]  # fmt: skip
+            helpers.append(
+                subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+            )
+        _draw(shares[0], traces, H, suffix, joint, out_dir)
+        for helper in helpers:
+            _, err = helper.communicate()
+            if helper.returncode != 0:
+                raise RuntimeError(
+                    f"drawing figures in a helper process failed (exit {helper.returncode}):\n"
+                    + err.strip()[-2000:]
+                )
+    finally:
+        for helper in helpers:
+            if helper.poll() is None:
+                helper.kill()
+                helper.wait()
+        os.unlink(file.name)
+
+
+def _draw(
+    names: Sequence[str],
+    traces: _Traces,
+    H: tuple[float, float],
+    suffix: str,
+    joint: dict[str, Array] | None,
+    out_dir: Path,
+) -> None:
+    """Draw and save the named figures, one after the other."""
+    builders = dict(_BUILDERS)
+    for name in names:
+        if name == JOINT_FIGURE:
+            assert joint is not None
+            fig = _fig12_joint(joint, suffix)
+        else:
+            fig = builders[name](traces, H, suffix)
         path = out_dir / name
         try:
             fig.savefig(path, dpi=DPI, format="png")
         finally:
             fig.clear()
         logger.debug("wrote %s", path)
-        paths.append(path)
-    joint = _joint_traces(table)
-    if joint is not None:
-        fig = _fig12_joint(joint, title_suffix)
-        path = out_dir / JOINT_FIGURE
-        try:
-            fig.savefig(path, dpi=DPI, format="png")
-        finally:
-            fig.clear()
-        paths.append(path)
-    logger.info("wrote %d figures to %s", len(paths), out_dir)
-    return paths
+
+
+def _helper_main(argv: Sequence[str]) -> None:
+    """A helper of `_draw_with_helpers`: TRACES.arrow OUT_DIR H_x H_y SUFFIX NAME..."""
+    path, out_dir, hx, hy, suffix, *names = argv
+    with pa.memory_map(path) as source:
+        table = pa.ipc.open_file(source).read_all()
+    _draw(names, _load(table), (float(hx), float(hy)), suffix, _joint_traces(table), Path(out_dir))
+
+
+if __name__ == "__main__":
+    import sys
+
+    _helper_main(sys.argv[1:])

@@ -80,6 +80,9 @@ class SpillQueue(Generic[T]):
         with self._ready:
             return len(self._memory) + self.on_disk
 
+    def empty(self) -> bool:
+        return self.qsize() == 0
+
     def put(self, item: T, payload: bytes) -> Put[T]:
         """Queue `item` (spilled as `payload`)."""
         with self._ready:

@@ -88,6 +88,39 @@ def test_writes_the_nine_figures_as_png(
         assert png_size(path) == expected_px, path.name
     # the Agg canvas is used directly: no pyplot figure is left registered
     assert _pylab_helpers.Gcf.get_num_fig_managers() == open_before
+    if not nan_gap:
+        # drawn by this process alone (above: by one per CPU, up to MAX_PROCESSES), byte
+        # for byte the same figures
+        alone = make_figures(table, tmp_path / "alone", H_true=H_TRUE, title_suffix=" (test)",
+                             processes=1)  # fmt: skip
+        for a, b in zip(alone, paths, strict=True):
+            assert a.read_bytes() == b.read_bytes(), a.name
+
+
+def test_a_helper_that_fails_is_an_error_that_says_so_and_leaves_no_file(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import sys
+
+    monkeypatch.setattr(sys, "executable", "/bin/false")  # the helper's interpreter
+    with pytest.raises(RuntimeError, match=r"figures in a helper process failed \(exit 1\)"):
+        # (nine processes: this one draws one figure before it looks at its helpers)
+        make_figures(synthetic_table(0.1, 0.005), tmp_path, H_true=H_TRUE, processes=9)
+    assert not list(tmp_path.glob(".traces-*"))  # the traces handed over are removed
+
+
+def test_the_number_of_drawing_processes_is_checked_and_bounded(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from telerehab import figures
+
+    with pytest.raises(ValueError, match="processes must be at least 1, got 0"):
+        figures._processes(0, 9)
+    assert figures._processes(12, 9) == 9
+    monkeypatch.setattr(figures.os, "sched_getaffinity", lambda _pid: set(range(64)))
+    assert figures._processes(None, 9) == figures.MAX_PROCESSES
+    monkeypatch.setattr(figures.os, "sched_getaffinity", lambda _pid: {0})
+    assert figures._processes(None, 9) == 1
 
 
 @pytest.mark.parametrize(

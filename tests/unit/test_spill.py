@@ -35,7 +35,7 @@ def test_past_its_memory_the_queue_spills_to_its_file_and_gives_everything_back_
     puts = [q.put(i, str(i).encode()) for i in range(10)]
     assert puts[:3] == [Put(False, None)] * 3
     assert puts[3:] == [Put(True, None)] * 7
-    assert (q.qsize(), q.on_disk, q.spilled) == (10, 7, 7)
+    assert (q.qsize(), q.on_disk, q.spilled, q.empty()) == (10, 7, 7, False)
     assert [q.get_nowait() for _ in range(5)] == [0, 1, 2, 3, 4]
     # what comes while some still wait on disk goes behind them, on disk too
     assert q.put(10, b"10") == Put(True, None)
@@ -44,6 +44,7 @@ def test_past_its_memory_the_queue_spills_to_its_file_and_gives_everything_back_
     assert q.put(11, b"11") == Put(False, None)
     assert q.on_disk == 0
     assert _items(q) == [11]
+    assert q.empty()
     q.close()
 
 
