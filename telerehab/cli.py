@@ -154,6 +154,11 @@ def recording_warning(bridge: dict[str, Any] | None) -> str:
     the viewer bridge's summary ("" when it holds them all)."""
     if not bridge:
         return ""
+    if "summary" in bridge and bridge["summary"] is None:
+        return (
+            "warning: the viewer bridge ended without its summary (killed? see viz.log): the "
+            "Rerun recording may lack rows. The traces, metrics and figures hold every row"
+        )
     parts = []
     for what, key in (("dropped by the bridge, which fell behind", "behind"),
                       ("lost on the way", "gaps")):  # fmt: skip

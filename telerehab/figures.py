@@ -27,10 +27,15 @@ logger = logging.getLogger(__name__)
 # [in] figure size and [dpi] resolution: 960 x 720 px
 FIGSIZE_IN = (8.0, 6.0)
 DPI = 120
-# the most processes that draw a run's figures (make_figures): on two CPUs, two took 7.2-7.4 s
+# the most processes that draw a run's figures (make_figures): on two CPUs, two took 7.0-7.6 s
 # where one took 11.3-12.7 s (a 10 s run's traces, a slow VM; the helper's start-up, ~1 s,
 # overlaps the drawing here)
 MAX_PROCESSES = 4
+# how long a helper may take to draw its share before it is killed (and the share drawn
+# here) [s]
+HELPER_TIMEOUT_S = 600.0
+# the key of the helpers' Arrow file metadata that carries H and the title suffix
+HELPER_META_KEY = "telerehab.figures"
 # points per plotted line; longer runs are reduced to a min/max envelope so spikes survive
 MAX_POINTS = 20_000
 # [s] the initial transient: zoom panels show it, clipped axes leave it off scale
@@ -727,8 +732,9 @@ def make_figures(
     ValueError for an unusable table or H_true. Uses the Agg canvas only, no pyplot state.
 
     The figures are drawn by up to `processes` processes, this one included (None: one per
-    usable CPU, up to MAX_PROCESSES; 1: all here): each takes ~1 s of CPU, most of it
-    matplotlib's text layout, and the PNGs are the same whoever draws them.
+    usable CPU, up to MAX_PROCESSES, or only this one if it changed matplotlib's rcParams;
+    1: all here): each takes ~1 s of CPU, most of it matplotlib's text layout, and the PNGs
+    are the same whoever draws them.
     """
     traces = _load(table)
     H = _check_H_true(H_true)
@@ -737,12 +743,13 @@ def make_figures(
     joint = _joint_traces(table)
     names = [name for name, _ in _BUILDERS] + ([JOINT_FIGURE] if joint is not None else [])
     n = _processes(processes, len(names))
+    drawing = _Drawing(traces, H, title_suffix, joint, out_dir)
     # figure i is drawn by process i mod n: this one draws share 0 while the others start
     shares = [names[i::n] for i in range(n)]
     if n == 1:
-        _draw(shares[0], traces, H, title_suffix, joint, out_dir)
+        drawing.draw(shares[0])
     else:
-        _draw_with_helpers(shares, table, traces, H, title_suffix, joint, out_dir)
+        _draw_with_helpers(shares, drawing)
     paths = [out_dir / name for name in names]
     logger.info("wrote %d figures to %s", len(paths), out_dir)
     return paths
@@ -754,89 +761,129 @@ def _processes(asked: int | None, figures: int) -> int:
         if asked < 1:
             raise ValueError(f"processes must be at least 1, got {asked}")
         return min(asked, figures)
+    if _rc_changed():
+        return 1  # helpers would draw with the matplotlibrc settings, not this process's
     return max(1, min(len(os.sched_getaffinity(0)), MAX_PROCESSES, figures))
 
 
-def _draw_with_helpers(
-    shares: Sequence[Sequence[str]],
-    table: pa.Table,
-    traces: _Traces,
-    H: tuple[float, float],
-    suffix: str,
-    joint: dict[str, Array] | None,
-    out_dir: Path,
-) -> None:
-    """Share 0 drawn here, each other share by a `python -m telerehab.figures` of its own.
+def _rc_changed() -> bool:
+    """Whether this process changed matplotlib's rcParams from what its matplotlibrc gives."""
+    import matplotlib as mpl
+
+    # (the backend is left out: pyplot resolves it on import, and the figures use Agg anyway)
+    now, given = dict(mpl.rcParams), dict(mpl.rc_params())
+    return any(now[k] != given.get(k) for k in now if k != "backend")
+
+
+def _draw_with_helpers(shares: Sequence[Sequence[str]], drawing: _Drawing) -> None:
+    """Share 0 drawn here, each other share by a `python -m telerehab.figures` of its own;
+    the share of a helper that fails is drawn here after all (with a warning).
 
     Plain child processes, not multiprocessing's: those re-import the caller's main module
     (a script without a main guard, or one read from stdin, would break them), and forked
-    ones would inherit the caller's threads' locks. The traces reach them as an Arrow file.
+    ones would inherit the caller's threads' locks. They get the loaded columns (float64)
+    as an Arrow file, H and the suffix in its metadata.
     """
+    import json
     import subprocess
     import sys
     import tempfile
 
-    with (
-        tempfile.NamedTemporaryFile(
-            dir=out_dir, prefix=".traces-", suffix=".arrow", delete=False
-        ) as file,
-        pa.ipc.new_file(file, table.schema) as writer,
-    ):
-        writer.write_table(table)
-    helpers = []
+    out_dir, joint = drawing.out_dir, drawing.joint
+    columns = {**(joint or {}), **drawing.traces.columns}
+    meta = {
+        HELPER_META_KEY: json.dumps(
+            {"H": list(drawing.H), "suffix": drawing.suffix, "joint": joint is not None}
+        )
+    }
+    table = pa.table(columns).replace_schema_metadata(meta)
+    # the helpers import this package from where this process found it
+    root = str(Path(__file__).resolve().parent.parent)
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")])),
+    }
+    path: str | None = None
+    helpers: list[tuple[Sequence[str], subprocess.Popen[str] | None]] = []
     try:
+        with tempfile.NamedTemporaryFile(
+            dir=out_dir, prefix=".traces-", suffix=".arrow", delete=False
+        ) as file:
+            path = file.name
+            with pa.ipc.new_file(file, table.schema) as writer:
+                writer.write_table(table)
         for share in shares[1:]:
-            cmd = [sys.executable, "-m", "telerehab.figures", file.name, str(out_dir),
-                   repr(H[0]), repr(H[1]), suffix, *share]  # fmt: skip
-            helpers.append(
-                subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-            )
-        _draw(shares[0], traces, H, suffix, joint, out_dir)
-        for helper in helpers:
-            _, err = helper.communicate()
-            if helper.returncode != 0:
-                raise RuntimeError(
-                    f"drawing figures in a helper process failed (exit {helper.returncode}):\n"
-                    + err.strip()[-2000:]
+            cmd = [sys.executable, "-m", "telerehab.figures", path, str(out_dir), *share]
+            try:
+                helper = subprocess.Popen(
+                    cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env
                 )
+            except OSError as exc:
+                logger.warning("could not start a helper to draw figures (%s); drawn here", exc)
+                helper = None
+            helpers.append((share, helper))
+        drawing.draw(shares[0])
+        for share, helper in helpers:
+            if helper is not None:
+                try:
+                    _, err = helper.communicate(timeout=HELPER_TIMEOUT_S)
+                except subprocess.TimeoutExpired:
+                    helper.kill()
+                    _, err = helper.communicate()
+                if helper.returncode == 0:
+                    continue
+                logger.warning(
+                    "a helper drawing %s failed (exit %s); drawn here:\n%s",
+                    ", ".join(share), helper.returncode, err.strip()[-2000:],
+                )  # fmt: skip
+            drawing.draw(share)
     finally:
-        for helper in helpers:
-            if helper.poll() is None:
+        for _, helper in helpers:
+            if helper is not None and helper.poll() is None:
                 helper.kill()
                 helper.wait()
-        os.unlink(file.name)
+        if path is not None:
+            os.unlink(path)
 
 
-def _draw(
-    names: Sequence[str],
-    traces: _Traces,
-    H: tuple[float, float],
-    suffix: str,
-    joint: dict[str, Array] | None,
-    out_dir: Path,
-) -> None:
-    """Draw and save the named figures, one after the other."""
-    builders = dict(_BUILDERS)
-    for name in names:
-        if name == JOINT_FIGURE:
-            assert joint is not None
-            fig = _fig12_joint(joint, suffix)
-        else:
-            fig = builders[name](traces, H, suffix)
-        path = out_dir / name
-        try:
-            fig.savefig(path, dpi=DPI, format="png")
-        finally:
-            fig.clear()
-        logger.debug("wrote %s", path)
+@dataclass(frozen=True)
+class _Drawing:
+    """What every figure of one make_figures call is drawn from, and where it goes."""
+
+    traces: _Traces
+    H: tuple[float, float]
+    suffix: str
+    joint: dict[str, Array] | None
+    out_dir: Path
+
+    def draw(self, names: Sequence[str]) -> None:
+        """Draw and save the named figures, one after the other."""
+        builders = dict(_BUILDERS)
+        for name in names:
+            if name == JOINT_FIGURE:
+                assert self.joint is not None
+                fig = _fig12_joint(self.joint, self.suffix)
+            else:
+                fig = builders[name](self.traces, self.H, self.suffix)
+            path = self.out_dir / name
+            try:
+                fig.savefig(path, dpi=DPI, format="png")
+            finally:
+                fig.clear()
+            logger.debug("wrote %s", path)
 
 
 def _helper_main(argv: Sequence[str]) -> None:
-    """A helper of `_draw_with_helpers`: TRACES.arrow OUT_DIR H_x H_y SUFFIX NAME..."""
-    path, out_dir, hx, hy, suffix, *names = argv
+    """A helper of `_draw_with_helpers`: TRACES.arrow OUT_DIR NAME..."""
+    import json
+
+    path, out_dir, *names = argv
     with pa.memory_map(path) as source:
         table = pa.ipc.open_file(source).read_all()
-    _draw(names, _load(table), (float(hx), float(hy)), suffix, _joint_traces(table), Path(out_dir))
+    meta = json.loads((table.schema.metadata or {})[HELPER_META_KEY.encode()])
+    H = (float(meta["H"][0]), float(meta["H"][1]))
+    joint = _joint_traces(table) if meta["joint"] else None
+    _Drawing(_load(table), H, meta["suffix"], joint, Path(out_dir)).draw(names)
 
 
 if __name__ == "__main__":

@@ -38,6 +38,8 @@ BRIDGE_GRACE_S = 5.0
 # logged) before it is killed [s]; saving, how long its recording may go without growing
 # (a bridge that fell far behind logs what waited on disk for longer than this)
 BRIDGE_STOP_S = 60.0
+# how long the copy of an ended process's output may take to reach its end [s]
+PUMP_JOIN_S = 5.0
 
 
 def free_port() -> int:
@@ -93,6 +95,8 @@ class Proc:
     ready: threading.Event = field(default_factory=threading.Event)
     ready_line: str = ""
     lines: list[str] = field(default_factory=list)
+    # the thread copying its output (done once the process has exited and its pipe closed)
+    pump: threading.Thread | None = None
 
 
 def _pump(proc: Proc, stream: IO[str], log_file: IO[str]) -> None:
@@ -236,7 +240,8 @@ class Launch:
         if role == VIZ:  # nice from its first import on, not once it has parsed its arguments
             be_nice(popen.pid)
         proc = Proc(role, popen, log_path)
-        threading.Thread(target=_pump, args=(proc, popen.stdout, log_file), daemon=True).start()
+        proc.pump = threading.Thread(target=_pump, args=(proc, popen.stdout, log_file), daemon=True)
+        proc.pump.start()
         self.procs[role] = proc
 
     def _wait_ready(self, roles: list[str]) -> None:
@@ -277,22 +282,28 @@ class Launch:
             # it ends by itself once the sites have left (its linger); asked only if it does not
             with contextlib.suppress(subprocess.TimeoutExpired):
                 bridge.popen.wait(BRIDGE_GRACE_S)
-            if bridge.popen.poll() is None:
-                bridge.popen.send_signal(signal.SIGTERM)
-            stop_s = BRIDGE_STOP_S if timeout_s is None else timeout_s
-            code = self._wait_bridge(bridge, stop_s)
-            if code is None:
-                log.error(
-                    "the viewer bridge did not end within %g s of SIGTERM%s; killed it (its "
-                    "recording may lack the last rows; see %s)",
-                    stop_s,
-                    " with its recording still growing" if self._recording_size() else "",
-                    bridge.log_path,
-                )
-                bridge.popen.kill()
-                code = bridge.popen.wait()
-            codes[VIZ] = code
+            codes[VIZ] = self._end_bridge(bridge, BRIDGE_STOP_S if timeout_s is None else timeout_s)
         return codes
+
+    def _end_bridge(self, bridge: Proc, stop_s: float) -> int:
+        """SIGTERM the bridge (it then logs what it still holds) and wait for it; SIGKILL it
+        once it has not ended within `stop_s` or, saving, once its recording has not grown
+        for `stop_s`. Its exit code."""
+        if bridge.popen.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                bridge.popen.send_signal(signal.SIGTERM)
+        code = self._wait_bridge(bridge, stop_s)
+        if code is None:
+            log.error(
+                "the viewer bridge had not ended %s %g s after SIGTERM; killed it (its "
+                "recording may lack rows; see %s)",
+                "and its recording had not grown for" if self._recording_size() else "within",
+                stop_s,
+                bridge.log_path,
+            )
+            bridge.popen.kill()
+            code = bridge.popen.wait()
+        return code
 
     def _recording_size(self) -> int:
         """The size of the recording the bridge saves [bytes] (0: none, or not saving)."""
@@ -342,6 +353,8 @@ class Launch:
         from telerehab.viz.bridge import SUMMARY_PREFIX
 
         bridge = self.procs.get(VIZ)
+        if bridge is not None and bridge.pump is not None and bridge.popen.poll() is not None:
+            bridge.pump.join(PUMP_JOIN_S)  # its last lines may still be on their way
         for line in reversed(bridge.lines if bridge is not None else []):
             if line.startswith(SUMMARY_PREFIX):
                 try:
@@ -384,12 +397,12 @@ class Launch:
 
     def stop(self, grace_s: float = 10.0) -> None:
         """SIGTERM the sites, then the relay (the router their last messages cross while they
-        wind down), then the bridge (so that it gets all of them); SIGKILL the group if
-        anything is still there after grace_s."""
+        wind down), then the bridge (so that it gets all of them); SIGKILL the group if a
+        site or the relay is still there after grace_s (the bridge: see `_end_bridge`)."""
         if self.pgid is None:
             return
         deadline = time.monotonic() + grace_s
-        order = (("master", "slave"), ("netem",), (VIZ,))
+        order = (("master", "slave"), ("netem",))
         for roles in order:
             group = [p for r, p in self.procs.items() if r in roles]
             alive = [p for p in group if p.popen.poll() is None]
@@ -399,6 +412,10 @@ class Launch:
             for p in alive:
                 with contextlib.suppress(subprocess.TimeoutExpired):
                     p.popen.wait(max(0.0, deadline - time.monotonic()))
+        bridge = self.procs.get(VIZ)
+        if bridge is not None and bridge.popen.poll() is None:
+            # last, so that it gets every batch; given the time its recording takes to end
+            self._end_bridge(bridge, BRIDGE_STOP_S)
         if any(p.popen.poll() is None for p in self.procs.values()):
             log.warning("processes still alive after SIGTERM, sending SIGKILL")
             with contextlib.suppress(ProcessLookupError):
@@ -453,6 +470,18 @@ def _status_watch(launch: Launch, stop: threading.Event) -> None:
         session.close()
 
 
+def _bridge_info(started: bool, summary: dict[str, Any] | None) -> dict[str, Any] | None:
+    """metrics.json's `run.viewer_bridge`: what the bridge logged into the recording, per
+    sender (batches of rows; "behind": dropped unlogged, "gaps": lost on the way, "spilled":
+    waited on disk); None without a bridge, {"summary": None} for one that ended without
+    saying (killed)."""
+    if not started:
+        return None
+    if summary is None:
+        return {"summary": None}
+    return {k: summary.get(k) for k in ("batches", "rows", "gaps", "behind", "spilled")}
+
+
 def _raise_interrupt(_signum: int, _frame: Any) -> None:
     raise KeyboardInterrupt
 
@@ -505,11 +534,7 @@ def launch_run(
         "interrupted": interrupted,
         "run_id": launch.run_id,
         "recording": recording,
-        # what the viewer bridge logged into it, per sender (batches of rows; "behind":
-        # dropped unlogged, "gaps": lost on the way); None without a bridge
-        "viewer_bridge": None
-        if bridge is None
-        else {k: bridge.get(k) for k in ("batches", "rows", "gaps", "behind", "spilled")},
+        "viewer_bridge": _bridge_info(launch.bridge, bridge),
         "launched_mono_ns": launched_mono_ns,
         **(run_info or {}),
     }

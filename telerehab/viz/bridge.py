@@ -69,7 +69,7 @@ SITES = ("master", "slave")
 # whole run; showing a viewer, it drops the oldest, so that what it shows stays current. Both
 # count what they do ("spilled", "behind"); the sites' trace files hold every row anyway.
 MAX_QUEUE = 2048
-# the spill file's limit [bytes]: ~10 minutes of both sites' telemetry
+# the most waiting on disk [bytes]: ~30 minutes of both sites' telemetry (~3 kB a batch)
 MAX_SPILL_BYTES = 1 << 30
 # rejected payloads described in the summary (key, size, reason; the first ones)
 MAX_REJECTED_EXAMPLES = 5
@@ -131,10 +131,11 @@ class Bridge:
         # the longest the queue of batches waiting to be logged got (falling behind shows here)
         self.max_queue = 0
         # per sender: batches dropped unlogged while the queue was full (with a viewer, the
-        # oldest; saving, those past the spill file's limit)
+        # oldest; saving, those the disk would not take: past MAX_SPILL_BYTES, or full)
         self.behind: Counter[str] = Counter()
-        # per sender: batches that waited in the spill file (logged, later)
+        # per sender: batches that waited in the spill files (logged, later)
         self.spilled: Counter[str] = Counter()
+        self._count_lock = threading.Lock()
 
     def _open_recording(self) -> None:
         """The Rerun side, once the bridge has joined the session: Rerun takes ~1 s of CPU to
@@ -183,24 +184,25 @@ class Bridge:
                 self.duplicates[batch.role] += 1  # sent again at the sync, yet not lost
                 return
         spilled, left_out = self._queue.put(batch, payload)
-        if spilled:
-            if not self.spilled:
-                log.info(
-                    "telerehab-viz: %d batches behind; the newer ones wait on disk beside the "
-                    "recording (logged once the bridge has caught up)",
-                    MAX_QUEUE,
-                )
-            self.spilled[batch.role] += 1
-        if left_out is not None:
-            if not self.behind:
-                log.warning(
-                    "telerehab-viz: %d batches behind; dropping %s unlogged (the sites' trace "
-                    "files are complete)",
-                    self._queue.qsize(),
-                    "the newest, the spill file is full" if left_out is batch else "the oldest",
-                )
-            self.behind[left_out.role] += 1
-        self.max_queue = max(self.max_queue, self._queue.qsize())
+        with self._count_lock:  # (the callbacks may run on several threads at once)
+            if spilled:
+                if not self.spilled:
+                    log.info(
+                        "telerehab-viz: %d batches behind; the newer ones wait on disk beside "
+                        "the recording (logged once the bridge has caught up)",
+                        MAX_QUEUE,
+                    )
+                self.spilled[batch.role] += 1
+            if left_out is not None:
+                if not self.behind:
+                    log.warning(
+                        "telerehab-viz: %d batches behind; dropping %s unlogged (the sites' "
+                        "trace files are complete)",
+                        self._queue.qsize(),
+                        "the newest: the disk takes no more" if left_out is batch else "the oldest",
+                    )
+                self.behind[left_out.role] += 1
+            self.max_queue = max(self.max_queue, self._queue.qsize())
 
     def _reject(self, key: str, payload: bytes, exc: ProtocolError) -> None:
         """Count a payload that is not a valid batch (dropped, never logged); describe the
@@ -271,11 +273,12 @@ class Bridge:
             "duplicates": dict(self.duplicates),
             "max_queue": self.max_queue,
             # batches dropped unlogged because the bridge was MAX_QUEUE batches behind (and,
-            # saving, its spill file full)
+            # saving, the disk took no more)
             "behind": dict(self.behind),
-            # batches that waited on disk because it was behind, logged later
+            # batches that waited on disk because it was behind, logged later, and the most
+            # bytes that waited there at once
             "spilled": dict(self.spilled),
-            "spill_file_max_bytes": self._queue.max_spill_bytes_used,
+            "spill_max_bytes": self._queue.max_spill_bytes_used,
             # rows left out of the live E(t): their other site's batch never came
             "energy_unpaired": self._energy.unpaired if self._energy is not None else 0,
         }

@@ -75,7 +75,9 @@ def test_writes_the_nine_figures_as_png(
     out_dir = tmp_path / "run" / "figures"  # created, parents included
     open_before = _pylab_helpers.Gcf.get_num_fig_managers()
 
-    paths = make_figures(table, out_dir, H_true=H_TRUE, title_suffix=" (test)")
+    # (the short case in two processes, the other as a caller would: one per CPU)
+    processes = None if nan_gap else 2
+    paths = make_figures(table, out_dir, H_true=H_TRUE, title_suffix=" (test)", processes=processes)
 
     assert [p.name for p in paths] == list(FIGURE_FILES)
     assert [p.name[:5] for p in paths] == [f"fig{n:02d}" for n in range(3, 12)]
@@ -89,23 +91,34 @@ def test_writes_the_nine_figures_as_png(
     # the Agg canvas is used directly: no pyplot figure is left registered
     assert _pylab_helpers.Gcf.get_num_fig_managers() == open_before
     if not nan_gap:
-        # drawn by this process alone (above: by one per CPU, up to MAX_PROCESSES), byte
-        # for byte the same figures
+        # drawn by this process alone (above: by it and a helper), byte for byte the same
         alone = make_figures(table, tmp_path / "alone", H_true=H_TRUE, title_suffix=" (test)",
                              processes=1)  # fmt: skip
         for a, b in zip(alone, paths, strict=True):
             assert a.read_bytes() == b.read_bytes(), a.name
 
 
-def test_a_helper_that_fails_is_an_error_that_says_so_and_leaves_no_file(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+def test_the_share_of_a_helper_that_fails_is_drawn_here_and_said_so(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
 ) -> None:
     import sys
 
-    monkeypatch.setattr(sys, "executable", "/bin/false")  # the helper's interpreter
-    with pytest.raises(RuntimeError, match=r"figures in a helper process failed \(exit 1\)"):
-        # (nine processes: this one draws one figure before it looks at its helpers)
-        make_figures(synthetic_table(0.1, 0.005), tmp_path, H_true=H_TRUE, processes=9)
+    from matplotlib.figure import Figure
+
+    from telerehab import figures
+
+    def tiny(*_: object) -> Figure:  # (cheap figures: what is tested is who draws them)
+        return Figure(figsize=(1, 1))
+
+    names = ["a.png", "b.png", "c.png"]
+    monkeypatch.setattr(figures, "_BUILDERS", tuple((n, tiny) for n in names))
+    monkeypatch.setattr(sys, "executable", "/bin/false")  # the helpers' interpreter
+    paths = make_figures(synthetic_table(0.1, 0.005), tmp_path, H_true=H_TRUE, processes=3)
+    # both helpers failed, and this process drew their figures after all
+    assert sorted(p.name for p in tmp_path.iterdir()) == names
+    assert [p.name for p in paths] == names
+    failed = [r for r in caplog.records if "failed (exit 1); drawn here" in r.getMessage()]
+    assert len(failed) == 2
     assert not list(tmp_path.glob(".traces-*"))  # the traces handed over are removed
 
 
@@ -121,6 +134,12 @@ def test_the_number_of_drawing_processes_is_checked_and_bounded(
     assert figures._processes(None, 9) == figures.MAX_PROCESSES
     monkeypatch.setattr(figures.os, "sched_getaffinity", lambda _pid: {0})
     assert figures._processes(None, 9) == 1
+    monkeypatch.setattr(figures.os, "sched_getaffinity", lambda _pid: set(range(64)))
+    import matplotlib as mpl
+
+    with mpl.rc_context({"font.size": 20}):  # a caller's own style: drawn by it alone
+        assert figures._processes(None, 9) == 1
+    assert figures._processes(None, 9) == figures.MAX_PROCESSES
 
 
 @pytest.mark.parametrize(

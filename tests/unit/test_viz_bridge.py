@@ -199,6 +199,12 @@ def test_a_run_says_when_its_recording_lacks_batches_and_stays_quiet_when_it_hol
     text = recording_warning({**whole, "behind": {"slave": 20, "master": 20}, "gaps": {"slave": 1}})
     assert "40 dropped by the bridge, which fell behind (master 20, slave 20)" in text
     assert "1 lost on the way (slave 1)" in text
+    # a bridge killed before its summary line: said, not taken for a whole recording
+    from telerehab.launcher import _bridge_info
+
+    assert _bridge_info(False, None) is None
+    assert "ended without its summary" in recording_warning(_bridge_info(True, None))
+    assert _bridge_info(True, {**whole, "max_queue": 9})["spilled"] == {"master": 80}
 
 
 def test_the_launcher_reads_the_bridge_summary_from_its_last_line() -> None:
