@@ -61,15 +61,18 @@ LOG_PERIOD_S = 0.1
 SAVE_LOG_ROWS = 1000
 SAVE_LOG_PERIOD_S = 1.0
 SITES = ("master", "slave")
-# the most batches waiting in memory to be logged: ~10 s of both sites' telemetry (~9 kB a
-# batch, ~18 MB). A bridge short of CPU falls behind (on a VM running at a third of its speed:
-# 5 700 batches in the first 30 s of a run, 8 000 and more in a 10-minute one, until it caught
-# up). Saving a recording, it keeps the newer ones in a temporary file beside it, up to
-# MAX_SPILL_BYTES, and logs them in order once it has caught up, so that the file holds the
-# whole run; showing a viewer, it drops the oldest, so that what it shows stays current. Both
-# count what they do ("spilled", "behind"); the sites' trace files hold every row anyway.
+# the most batches waiting in memory to be logged, showing a viewer: ~10 s of both sites'
+# telemetry (5.6-6.9 kB a batch decoded, ~13 MB). A bridge short of CPU falls behind (on a VM
+# running at a third of its speed: 5 700 batches in the first 30 s of a run, 8 000 and more in
+# a 10-minute one, until it caught up); past this it drops the oldest, so that what it shows
+# stays current. Saving a recording, it keeps at most MAX_QUEUE_SAVING in memory and the newer
+# ones in temporary files beside it, up to MAX_SPILL_BYTES, and logs them in order once it has
+# caught up, so that the file holds the whole run (nobody watches it live: its memory may as
+# well stay small). Both count what they do ("behind", "spilled"); the sites' trace files hold
+# every row anyway.
 MAX_QUEUE = 2048
-# the most waiting on disk [bytes]: ~30 minutes of both sites' telemetry (~3 kB a batch)
+MAX_QUEUE_SAVING = 256
+# the most waiting on disk [bytes]: ~20 minutes of both sites' telemetry (3.3-4.2 kB a batch)
 MAX_SPILL_BYTES = 1 << 30
 # rejected payloads described in the summary (key, size, reason; the first ones)
 MAX_REJECTED_EXAMPLES = 5
@@ -107,7 +110,7 @@ class Bridge:
         # (a Condition's wait, as in queue.Queue: CPython 3.11's SimpleQueue.get(timeout=...)
         # waits forever once a signal handler has run past its deadline)
         self._queue: SpillQueue[Telemetry] = SpillQueue(
-            MAX_QUEUE,
+            MAX_QUEUE_SAVING if saved else MAX_QUEUE,
             load=lambda payload: decode(payload, Telemetry),
             spill_dir=spec.path.parent if saved and spec.path is not None else None,
             max_spill_bytes=MAX_SPILL_BYTES,
@@ -190,7 +193,7 @@ class Bridge:
                     log.info(
                         "telerehab-viz: %d batches behind; the newer ones wait on disk beside "
                         "the recording (logged once the bridge has caught up)",
-                        MAX_QUEUE,
+                        MAX_QUEUE_SAVING,
                     )
                 self.spilled[batch.role] += 1
             if left_out is not None:
@@ -272,8 +275,8 @@ class Bridge:
             "gaps": self.gaps(),
             "duplicates": dict(self.duplicates),
             "max_queue": self.max_queue,
-            # batches dropped unlogged because the bridge was MAX_QUEUE batches behind (and,
-            # saving, the disk took no more)
+            # batches dropped unlogged: showing a viewer, because the bridge was MAX_QUEUE
+            # batches behind; saving, because the disk took no more
             "behind": dict(self.behind),
             # batches that waited on disk because it was behind, logged later, and the most
             # bytes that waited there at once

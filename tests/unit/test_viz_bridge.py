@@ -145,7 +145,7 @@ def test_a_bridge_that_saves_and_falls_behind_spills_to_disk_and_logs_every_row_
 ) -> None:
     """The same 130 batches at a queue of 50, saving a recording: the 80 past the queue wait
     in a file beside it, none is dropped, and every row is logged, in the order it came."""
-    monkeypatch.setattr(bridge_mod, "MAX_QUEUE", 50)
+    monkeypatch.setattr(bridge_mod, "MAX_QUEUE_SAVING", 50)
     clock = [0.0]
     b = _bridge(f"save={tmp_path / 'run.rrd'}", monkeypatch, clock)
     for k in range(130):
