@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from common.errors import ConfigError, Interrupted, TelerehabError
+from telerehab_runtime.realtime import limit_malloc_arenas
 from telerehab_runtime.transport import ZenohOptions
 
 ENV_KEY = "TELEREHAB_KEY"
@@ -282,6 +283,8 @@ def run_process_main(
     build: Callable[[argparse.Namespace], Callable[[], Any]],
 ) -> int:
     """Parse, configure logging, build and run; a TelerehabError is one line on stderr."""
+    # before any thread (Zenoh's) allocates: a long session's memory stays flatter
+    limit_malloc_arenas()
     args = parser.parse_args(argv)
     logging.basicConfig(
         level=getattr(logging, str(args.log_level).upper(), logging.INFO),

@@ -19,6 +19,28 @@ log = logging.getLogger(__name__)
 # 10 % of a CPU more for the other processes; the normal scheduler wakes later
 FIFO_SPIN_NS = 100_000
 SPIN_NS = 300_000
+# glibc's malloc arenas per process. By default a thread that finds the arenas busy makes
+# another, up to 8 per CPU; Zenoh's ~60 threads (in the relay) allocate without the GIL, and
+# on a VM that stalled the loops a relay grew +107 MB over 10 minutes, its arenas
+# fragmented; with 2, +27 MB, and the slave +4 instead of +13 MB (docs/BENCHMARKS.md,
+# eleventh session)
+MALLOC_ARENAS = 2
+# mallopt's parameter for it (glibc's malloc.h)
+_M_ARENA_MAX = -8
+
+
+def limit_malloc_arenas(arenas: int = MALLOC_ARENAS) -> bool:
+    """Cap this process's glibc malloc arenas (call it before its threads start); False
+    where $MALLOC_ARENA_MAX is set (the user's choice stands) or this is not glibc."""
+    if os.environ.get("MALLOC_ARENA_MAX"):
+        return False
+    import ctypes
+
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):
+        return False
+    return bool(mallopt(_M_ARENA_MAX, arenas))
 
 
 def make_realtime(priority: int) -> bool:
