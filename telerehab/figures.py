@@ -791,11 +791,8 @@ def _draw_with_helpers(shares: Sequence[Sequence[str]], drawing: _Drawing) -> No
 
     out_dir, joint = drawing.out_dir, drawing.joint
     columns = {**(joint or {}), **drawing.traces.columns}
-    meta = {
-        HELPER_META_KEY: json.dumps(
-            {"H": list(drawing.H), "suffix": drawing.suffix, "joint": joint is not None}
-        )
-    }
+    # (the joint columns go only with a joint slave: the helpers find them, or not, as here)
+    meta = {HELPER_META_KEY: json.dumps({"H": list(drawing.H), "suffix": drawing.suffix})}
     table = pa.table(columns).replace_schema_metadata(meta)
     # the helpers import this package from where this process found it
     root = str(Path(__file__).resolve().parent.parent)
@@ -882,8 +879,7 @@ def _helper_main(argv: Sequence[str]) -> None:
         table = pa.ipc.open_file(source).read_all()
     meta = json.loads((table.schema.metadata or {})[HELPER_META_KEY.encode()])
     H = (float(meta["H"][0]), float(meta["H"][1]))
-    joint = _joint_traces(table) if meta["joint"] else None
-    _Drawing(_load(table), H, meta["suffix"], joint, Path(out_dir)).draw(names)
+    _Drawing(_load(table), H, meta["suffix"], _joint_traces(table), Path(out_dir)).draw(names)
 
 
 if __name__ == "__main__":

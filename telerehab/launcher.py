@@ -4,6 +4,7 @@ stop them all on exit or Ctrl-C, and merge their outputs into one run folder."""
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 import os
 import shutil
@@ -348,8 +349,6 @@ class Launch:
 
     def bridge_summary(self) -> dict[str, Any] | None:
         """What the viewer bridge said it logged (its last line), None without one."""
-        import json
-
         from telerehab.viz.bridge import SUMMARY_PREFIX
 
         bridge = self.procs.get(VIZ)
@@ -365,8 +364,6 @@ class Launch:
         return None
 
     def _record_from_traces(self) -> str | None:
-        import json
-
         from telerehab.viz.after_run import record_run, transitions_from_report
         from telerehab_runtime.tracefile import read_trace
 
