@@ -6,6 +6,7 @@ master whose certificate our CA did not sign, and a fuzz of the control records.
 from __future__ import annotations
 
 import json
+import random
 import secrets
 import signal
 import threading
@@ -41,7 +42,7 @@ from telerehab_runtime.session import Member
 from telerehab_runtime.tracefile import read_trace
 from telerehab_runtime.transport import ZenohOptions, open_session, wait_matching
 from tests.host_probe import host_assert
-from tests.strategies import anything
+from tests.strategies import MUTANTS, anything, mutate
 from tests.support import (
     Processes,
     assert_same_as_inproc,
@@ -524,17 +525,24 @@ def test_fuzz_the_control_plane_of_a_parked_slave(procs: Processes, tmp_path: Pa
             st.integers(0, 2**16),
         )
 
-        # 40 messages to an example: hypothesis costs ~5 ms per example on a slow VM
+        # 40 messages to an example: 8 drawn, each sent as it is and then as MUTANTS mutants
+        # of its payload, signed the same way (hypothesis costs ~5 ms per example and ~2.5 ms
+        # per message drawn on a slow VM: 10 000 drawn took 28 s there)
+        drawn = 8
+
         @settings(
-            max_examples=10_000 // 40,
+            max_examples=10_000 // (drawn * (1 + MUTANTS)),
             deadline=None,
             suppress_health_check=list(HealthCheck),
             database=None,
         )
-        @given(st.lists(message, min_size=40, max_size=40))
-        def send_all(batch: list[tuple[str, bytes, str, bytes, int]]) -> None:
-            for m in batch:
-                send(*m)
+        @given(st.lists(message, min_size=drawn, max_size=drawn), st.integers(0, 2**32 - 1))
+        def send_all(batch: list[tuple[str, bytes, str, bytes, int]], seed: int) -> None:
+            rng = random.Random(seed)
+            for channel, payload, signing, noise, n in batch:
+                send(channel, payload, signing, noise, n)
+                for k in range(1, MUTANTS + 1):
+                    send(channel, mutate(payload, rng), signing, noise, n + k)
 
         def send(channel: str, payload: bytes, signing: str, noise: bytes, n: int) -> None:
             ke = key_exprs[channel]

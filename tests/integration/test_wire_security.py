@@ -16,7 +16,6 @@ import numpy as np
 import pytest
 import zenoh
 from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
 
 from common.protocol import Keys, MasterState, Start, encode
 from telerehab_runtime.auth import Signer, generate_key, read_key_file, write_key_file
@@ -24,7 +23,7 @@ from telerehab_runtime.control_auth import SiteAuth
 from telerehab_runtime.session import Member
 from telerehab_runtime.tracefile import read_trace
 from telerehab_runtime.transport import ZenohOptions, open_session
-from tests.strategies import payloads
+from tests.strategies import MUTANTS, mutated_batches, payloads
 from tests.support import Process, Processes, common_args, free_port
 
 # multiprocess runs of a few seconds each
@@ -109,11 +108,13 @@ def valid_payload(seq: int) -> bytes:
     )
 
 
-def fuzz_payloads(n: int = 10_000, per_example: int = 40) -> list[bytes]:
-    """n payloads drawn from `payloads`, per_example at a time: hypothesis costs ~5 ms per
-    example on a slow VM (10 000 single draws took 57 s there, 40 at a time 13 s) and a
-    list of them mixes the rejection reasons as widely."""
-    drawn: list[bytes] = []
+def fuzz_payloads(n: int = 10_000, drawn: int = 8) -> list[bytes]:
+    """n payloads: `drawn` from `payloads` to an example, each with its MUTANTS. Hypothesis
+    costs ~5 ms per example and ~2 ms per payload drawn on a slow VM (10 000 single draws
+    took 57 s there, 40 to an example 13-17 s); a list of them mixes the rejection reasons
+    as widely."""
+    drawn_all: list[bytes] = []
+    per_example = drawn * (1 + MUTANTS)
 
     @settings(
         max_examples=n // per_example,
@@ -121,12 +122,12 @@ def fuzz_payloads(n: int = 10_000, per_example: int = 40) -> list[bytes]:
         suppress_health_check=list(HealthCheck),
         database=None,
     )
-    @given(st.lists(payloads, min_size=per_example, max_size=per_example))
+    @given(mutated_batches(payloads, drawn))
     def draw(batch: list[bytes]) -> None:
-        drawn.extend(batch)
+        drawn_all.extend(batch)
 
     draw()
-    return drawn
+    return drawn_all
 
 
 def test_fuzz_a_running_slave(procs: Processes, tmp_path: Path) -> None:

@@ -8,7 +8,6 @@ import math
 import msgpack
 import pytest
 from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
 
 from common.errors import ProtocolError
 from common.protocol import (
@@ -22,7 +21,7 @@ from common.protocol import (
     decode,
     encode,
 )
-from tests.strategies import MASTER, body, payloads
+from tests.strategies import MASTER, MUTANTS, body, mutated_batches, payloads
 
 SLAVE = SlaveState(
     7, 5, 0.007, 7_000_000, (1.7, 0.3), (0.0, 0.1), (1.7, 0.3), (2.0, -3.0), (2.0, 1.9),
@@ -117,9 +116,11 @@ FUZZ_INBOX = Inbox(MasterState)
 FUZZ_SENT = [0]
 
 
-# 10 000 payloads, 40 to an example: hypothesis costs ~5 ms per example on a slow VM
-# (10 000 single draws: 71 s there)
-FUZZ_PER_EXAMPLE = 40
+# 10 000 payloads, 40 to an example: 8 drawn, each with its MUTANTS (hypothesis costs ~5 ms
+# per example on a slow VM, and ~2 ms per payload drawn: 10 000 single draws took 71 s
+# there, 10 000 drawn 40 to an example 20 s)
+FUZZ_DRAWN = 8
+FUZZ_PER_EXAMPLE = FUZZ_DRAWN * (1 + MUTANTS)
 
 
 @pytest.mark.slow
@@ -128,7 +129,7 @@ FUZZ_PER_EXAMPLE = 40
     deadline=None,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
 )
-@given(st.lists(payloads, min_size=FUZZ_PER_EXAMPLE, max_size=FUZZ_PER_EXAMPLE))
+@given(mutated_batches(payloads, FUZZ_DRAWN))
 def test_fuzz_decoder_and_inbox(batch: list[bytes]) -> None:
     """Any payload: the decoder returns a valid record or raises ProtocolError (never
     anything else), and the inbox counts it exactly once."""
