@@ -118,7 +118,7 @@ def test_a_peer_without_keys_changes_nothing(procs: Processes, tmp_path: Path, c
     session = f"rogue-{clock}"
     session_key, relay_key = make_keys(tmp_path)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    duration = "3" if clock == "realtime" else "10"
+    duration = "3" if clock == "realtime" else "4"
     relay = procs.start("netem", "netem", "-l", endpoint, "--key-file", relay_key,
                         "--duration", duration,
                         *common_args(session, tmp_path, "netem", clock))  # fmt: skip

@@ -84,70 +84,30 @@ def test_10_percent_loss_delivers_90_percent(procs: Processes, tmp_path: Path) -
     assert netem["stats"]["m2s"]["dropped"] == sent - delivered
 
 
-def test_live_reconfiguration_takes_effect(procs: Processes, tmp_path: Path) -> None:
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    relay = procs.start(
-        "netem",
-        "netem",
-        "-l",
-        endpoint,
-        *common_args("live", tmp_path, "netem"),
-        "--duration",
-        "15",
-    )
+def test_live_reconfiguration_takes_effect(
+    procs: Processes, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from telerehab.cli import main
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    # lockstep runs ~2x faster than real time on a quiet VM; the two CLI calls below, made in
+    # this process, take ~0.1 s there (started as programs, ~1 s each on a slow VM)
+    duration = ["--duration", "5"]
+    relay = procs.start("netem", "netem", "-l", endpoint, *common_args("live", tmp_path, "netem"),
+                        *duration)  # fmt: skip
     relay.wait_ready()
     sites = [
-        procs.start(
-            # long enough (lockstep runs ~2x real time) for two CLI calls while it runs
-            r,
-            f"{r}_site",
-            "-e",
-            endpoint,
-            *common_args("live", tmp_path, r),
-            "--duration",
-            "15",
-        )
+        procs.start(r, f"{r}_site", "-e", endpoint, *common_args("live", tmp_path, r), *duration)
         for r in ("master", "slave")
     ]
     for p in sites:
         p.wait_ready()
+    where = ["--session", "live", "-e", endpoint]
     # reconfigure while it runs; the relay applies it at the tick it is at
-    cmd = [
-        sys.executable,
-        "-m",
-        "telerehab.cli",
-        "netem",
-        "set",
-        "--session",
-        "live",
-        "-e",
-        endpoint,
-        "--m2s",
-        "delay 30ms",
-    ]
-    out = subprocess.run(cmd, capture_output=True, text=True, timeout=30)
-    assert out.returncode == 0, out.stderr
-    assert json.loads(out.stdout)["m2s"] == "delay 30ms"
-    stats = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "telerehab.cli",
-            "netem",
-            "stats",
-            "--session",
-            "live",
-            "-e",
-            endpoint,
-            "--json",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=30,
-    )
-    assert stats.returncode == 0, stats.stderr
-    assert json.loads(stats.stdout)["m2s"]["netem"] == "delay 30ms"
+    assert main(["netem", "set", *where, "--m2s", "delay 30ms"]) == 0
+    assert json.loads(capsys.readouterr().out)["m2s"] == "delay 30ms"
+    assert main(["netem", "stats", *where, "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["m2s"]["netem"] == "delay 30ms"
     for p in [*sites, relay]:
         assert p.wait(90) == 0, p.output
     events = json.loads((tmp_path / "netem" / "netem.json").read_text())["events"]
@@ -155,6 +115,7 @@ def test_live_reconfiguration_takes_effect(procs: Processes, tmp_path: Path) -> 
     tick = events[0]["tick"]
     s = site_table(tmp_path, "slave")
     age = s["master_age_ms"]
+    assert len(age) - tick > 1000, f"reconfigured at tick {tick} of {len(age)}: too late to judge"
     assert np.all(age[:tick] == 0.0)  # a perfect link before
     assert np.allclose(age[tick + 31 :], 30.0)  # 30 ms late once the first delayed one is in
 

@@ -175,7 +175,7 @@ def test_rogue_publisher_is_rejected_and_the_arm_does_not_move(
             )
             fake.put(payload, att)
             time.sleep(0.0005)
-        time.sleep(0.3)
+        fake.wait_counted()  # every one of them rejected or taken, by the slave's own count
         site = stop_slave(slave, tmp_path)
     finally:
         fake.close()
