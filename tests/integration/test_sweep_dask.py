@@ -246,21 +246,32 @@ class DaskCluster:
         return proc
 
     def scheduler(self, host: str = "127.0.0.1", prefix: list[str] | None = None) -> str:
-        proc = self.start(
+        """Start the scheduler on a free port and return its address at once: the workers
+        started next import Dask while it does (each ~2 s on a slow VM), and keep trying to
+        reach it until it listens; a worker's registration says that it does."""
+        port = free_port()  # (free here; in a namespace of its own, any port is)
+        self.start(
             "scheduler",
             "dask",
             "scheduler",
             "--host",
             host,
             "--port",
-            "0",
+            str(port),
             "--no-dashboard",
             "--dashboard-address",
             f"{host}:0",
             prefix=prefix,
         )
-        self.address = proc.wait_for(r"Scheduler at:\s+(tcp://\S+)").group(1)
+        self.address = f"tcp://{host}:{port}"
         return self.address
+
+    def workers(self, n: int, **kw: Any) -> list[Process]:
+        """n workers started at once, returned once each registered."""
+        procs = [self.worker(wait=False, **kw) for _ in range(n)]
+        for proc in procs:
+            proc.wait_for(r"Registered to:")
+        return procs
 
     def worker(self, host: str = "127.0.0.1", *, wait: bool = True, **kw: Any) -> Process:
         """One single-threaded worker process (no nanny: its PID is the worker)."""
@@ -331,8 +342,7 @@ def test_dask_cli_cluster_gives_the_local_rows(
     local_small: Path, dask_cli: DaskCluster, tmp_path: Path
 ) -> None:
     dask_cli.scheduler()
-    dask_cli.worker()
-    dask_cli.worker()
+    dask_cli.workers(2)
     sweep = dask_cli.sweep(_write(tmp_path, SMALL), tmp_path / "out")
     assert sweep.wait(60) == 0, sweep.output
     _assert_same_results(local_small, tmp_path / "out")
@@ -471,7 +481,7 @@ def test_worker_killed_mid_row_every_row_exactly_once(
     from distributed import Client
 
     address = dask_cli.scheduler()
-    workers = [dask_cli.worker(), dask_cli.worker()]
+    workers = dask_cli.workers(2)
     out = tmp_path / "out"
     result: dict[str, Any] = {}
 
