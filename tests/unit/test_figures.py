@@ -17,7 +17,10 @@ from telerehab.figures import (
     FIGURE_FILES,
     REQUIRED_COLUMNS,
     TraceColumnError,
+    _check_H_true,
     _decimate,
+    _Drawing,
+    _load,
     make_figures,
 )
 
@@ -91,11 +94,14 @@ def test_writes_the_nine_figures_as_png(
     # the Agg canvas is used directly: no pyplot figure is left registered
     assert _pylab_helpers.Gcf.get_num_fig_managers() == open_before
     if not nan_gap:
-        # drawn by this process alone (above: by it and a helper), byte for byte the same
-        alone = make_figures(table, tmp_path / "alone", H_true=H_TRUE, title_suffix=" (test)",
-                             processes=1)  # fmt: skip
-        for a, b in zip(alone, paths, strict=True):
-            assert a.read_bytes() == b.read_bytes(), a.name
+        # the helper's share (every other figure) drawn by this process, byte for byte the same
+        helped = list(FIGURE_FILES[1::2])
+        alone = tmp_path / "alone"
+        alone.mkdir()
+        drawing = _Drawing(_load(table), _check_H_true(H_TRUE), " (test)", None, alone)
+        drawing.draw(helped)
+        for name in helped:
+            assert (alone / name).read_bytes() == (out_dir / name).read_bytes(), name
 
 
 def test_the_share_of_a_helper_that_fails_is_drawn_here_and_said_so(
