@@ -87,7 +87,8 @@ payloads = (
 # a few µs
 MUTANTS = 4
 # bytes a fuzzer sets on purpose: the edges of a byte and msgpack's type markers (nil, the
-# never-used 0xc1, bin/str/array/map headers, float64, uint64, int64, fixarray, fixmap)
+# never-used 0xc1, true, bin/str/array/map headers, float64, uint64, int64, the largest
+# fixstr, and fixarray and fixmap headers)
 EDGE_BYTES = bytes(
     [0x00, 0x01, 0x7F, 0x80, 0xFF, 0xC0, 0xC1, 0xC3, 0xC6, 0xCB, 0xCF, 0xD3, 0xDB, 0xDD, 0xDF,
      0x90, 0x9F, 0x8F, 0xBF]

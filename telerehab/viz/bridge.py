@@ -129,6 +129,9 @@ class Bridge:
         self.duplicates: Counter[str] = Counter()
         # rows waiting to be logged, per sender: (columns, rows, wall_ns or None) blocks
         self._pending: dict[str, list[tuple[tuple[str, ...], np.ndarray, np.ndarray | None]]] = {}
+        # the rows in each sender's pending blocks (kept, not summed per batch: a bridge that
+        # catches up 1 000-row blocks of 10-row batches would add 100 lengths a batch)
+        self._pending_rows: Counter[str] = Counter()
         # when each sender's rows were last logged [s, monotonic]
         self._last_log: dict[str, float] = {}
         # the longest the queue of batches waiting to be logged got (falling behind shows here)
@@ -332,7 +335,8 @@ class Bridge:
             else:
                 wall = None if batch.wall_ns is None else np.frombuffer(batch.wall_ns, dtype="<i8")
             self._pending.setdefault(role, []).append((batch.columns, data, wall))
-            if sum(len(d) for _, d, _ in self._pending[role]) >= self.log_rows:
+            self._pending_rows[role] += len(data)
+            if self._pending_rows[role] >= self.log_rows:
                 self._log_pending(role)
         if len(data) and "t_s" in batch.columns:
             self._last_row_t[role] = float(data[-1, batch.columns.index("t_s")])
@@ -349,6 +353,7 @@ class Bridge:
     def _log_pending(self, role: str) -> None:
         """One Rerun batch of a site's pending rows (blocks with the same columns joined)."""
         blocks = self._pending.pop(role, [])
+        self._pending_rows[role] = 0
         while blocks:
             columns = blocks[0][0]
             same = [b for b in blocks if b[0] == columns]

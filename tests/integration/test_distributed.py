@@ -90,8 +90,8 @@ def test_live_reconfiguration_takes_effect(
     from telerehab.cli import main
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    # lockstep runs ~2x faster than real time on a quiet VM; the two CLI calls below, made in
-    # this process, take ~0.1 s there (started as programs, ~1 s each on a slow VM)
+    # lockstep ran these 5 000 ticks in ~4 s on a slow VM, faster elsewhere; the two CLI calls
+    # below, made in this process, take a fraction of a second (as programs, ~1 s each there)
     duration = ["--duration", "5"]
     relay = procs.start("netem", "netem", "-l", endpoint, *common_args("live", tmp_path, "netem"),
                         *duration)  # fmt: skip

@@ -78,7 +78,7 @@ def test_every_sender_is_logged_in_blocks_at_least_once_a_block(
     b._log_all()
     sizes = [n for _, n, _ in fake.rows]
     assert sum(sizes) == 3000
-    assert max(sizes) == round(block_s * 1000)  # blocks, not 10-row sends
+    assert sizes == [round(block_s * 1000)] * round(3 / block_s)  # whole blocks, not 10-row sends
     m2s = [(n, t) for d, n, t in fake.network if d == "m2s"]
     assert sum(n for n, _ in m2s) == 30
     times = [t for _, t in m2s]
