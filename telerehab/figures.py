@@ -736,14 +736,11 @@ def make_figures(
     1: all here): each takes ~1 s of CPU, most of it matplotlib's text layout, and the PNGs
     are the same whoever draws them.
     """
-    traces = _load(table)
-    H = _check_H_true(H_true)
     out_dir = Path(out_dir)
+    drawing = _Drawing.of(table, H_true, title_suffix, out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    joint = _joint_traces(table)
-    names = [name for name, _ in _BUILDERS] + ([JOINT_FIGURE] if joint is not None else [])
+    names = [name for name, _ in _BUILDERS] + ([JOINT_FIGURE] if drawing.joint is not None else [])
     n = _processes(processes, len(names))
-    drawing = _Drawing(traces, H, title_suffix, joint, out_dir)
     # figure i is drawn by process i mod n: this one draws share 0 while the others start
     shares = [names[i::n] for i in range(n)]
     if n == 1:
@@ -853,6 +850,13 @@ class _Drawing:
     joint: dict[str, Array] | None
     out_dir: Path
 
+    @classmethod
+    def of(cls, table: pa.Table, H_true: Sequence[float], suffix: str, out_dir: Path) -> _Drawing:
+        """From a run's traces (checked: see make_figures); the joint slave's columns when
+        the table has them."""
+        traces = _load(table)
+        return cls(traces, _check_H_true(H_true), suffix, _joint_traces(table), out_dir)
+
     def draw(self, names: Sequence[str]) -> None:
         """Draw and save the named figures, one after the other."""
         builders = dict(_BUILDERS)
@@ -878,8 +882,7 @@ def _helper_main(argv: Sequence[str]) -> None:
     with pa.memory_map(path) as source:
         table = pa.ipc.open_file(source).read_all()
     meta = json.loads((table.schema.metadata or {})[HELPER_META_KEY.encode()])
-    H = (float(meta["H"][0]), float(meta["H"][1]))
-    _Drawing(_load(table), H, meta["suffix"], _joint_traces(table), Path(out_dir)).draw(names)
+    _Drawing.of(table, meta["H"], meta["suffix"], Path(out_dir)).draw(names)
 
 
 if __name__ == "__main__":

@@ -17,10 +17,8 @@ from telerehab.figures import (
     FIGURE_FILES,
     REQUIRED_COLUMNS,
     TraceColumnError,
-    _check_H_true,
     _decimate,
     _Drawing,
-    _load,
     make_figures,
 )
 
@@ -98,8 +96,7 @@ def test_writes_the_nine_figures_as_png(
         helped = list(FIGURE_FILES[1::2])
         alone = tmp_path / "alone"
         alone.mkdir()
-        drawing = _Drawing(_load(table), _check_H_true(H_TRUE), " (test)", None, alone)
-        drawing.draw(helped)
+        _Drawing.of(table, H_TRUE, " (test)", alone).draw(helped)
         for name in helped:
             assert (alone / name).read_bytes() == (out_dir / name).read_bytes(), name
 
