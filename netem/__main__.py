@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import sys
 
-from netem.relay import relay_main
+from telerehab_runtime.realtime import one_blas_thread
 
 
 def main(argv: list[str] | None = None) -> int:
+    one_blas_thread()  # before numpy is imported, with the relay
+    from netem.relay import relay_main
+
     return relay_main(argv)
 
 

@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from slave_site.core import SlaveCore
-from telerehab_runtime.site import site_main
+from telerehab_runtime.realtime import one_blas_thread
 
 DESCRIPTION = (
     "The patient's slave site of a telerehab session, as one process. It prints one "
@@ -14,6 +13,10 @@ DESCRIPTION = (
 
 
 def main(argv: list[str] | None = None) -> int:
+    one_blas_thread()  # before numpy is imported, with the core
+    from slave_site.core import SlaveCore
+    from telerehab_runtime.site import site_main
+
     return site_main("slave", SlaveCore, DESCRIPTION, argv)
 
 

@@ -22,6 +22,7 @@ from telerehab_runtime.options import (
     rt_priority_arg,
     with_netem_args,
 )
+from telerehab_runtime.realtime import one_blas_thread
 
 log = logging.getLogger("telerehab")
 # when this command started (its imports included): `telerehab run` reports tick 0 from here
@@ -806,6 +807,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    one_blas_thread()  # before numpy is imported: this process, and the programs it starts
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(

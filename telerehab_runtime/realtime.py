@@ -29,6 +29,24 @@ MALLOC_ARENAS = 2
 _M_ARENA_MAX = -8
 
 
+# numpy's OpenBLAS starts a thread per CPU when numpy is imported, and on a 2-CPU VM that
+# thread spun ~0.1 s of CPU during the import (0.35 → 0.25 s of CPU to `import numpy`): four
+# programs starting at once spend it on the CPUs that bring tick 0 (1.10-1.28 → 0.83-1.17 s
+# after the start, 4 alternated pairs). The programs only multiply 2x2 matrices, which
+# OpenBLAS never splits between threads, so one thread changes no result.
+BLAS_THREADS_VAR = "OPENBLAS_NUM_THREADS"
+
+
+def one_blas_thread() -> bool:
+    """Ask numpy's OpenBLAS for one thread (call it before numpy is imported); False where
+    $OPENBLAS_NUM_THREADS is set already (the user's choice stands, and this process's
+    children inherit either)."""
+    if os.environ.get(BLAS_THREADS_VAR):
+        return False
+    os.environ[BLAS_THREADS_VAR] = "1"
+    return True
+
+
 def limit_malloc_arenas(arenas: int = MALLOC_ARENAS) -> bool:
     """Cap this process's glibc malloc arenas (call it before its threads start); False
     where $MALLOC_ARENA_MAX is set (the user's choice stands) or this is not glibc."""
