@@ -349,6 +349,7 @@ def figures(
     # the end of a run brakes (STOPPED); a HOLD before that is unplanned
     holds = np.flatnonzero((state == HOLD) & (np.roll(state, 1) != HOLD))
     share = {name: float(np.mean(state == i)) for i, name in enumerate(SAFETY_STATES)}
+    hold_notes = hold_descriptions(slave, state, holds, out / "metrics.json")
     sites = {}
     for role in ("master", "slave"):
         t = json.loads((out / role / f"{role}.json").read_text())["timing"]
@@ -370,11 +371,31 @@ def figures(
         "tick0_after_start_s": tick0_s,
         "ticks": n,
         "unplanned_holds": len(holds),
+        "holds": hold_notes,
         "share": share,
         "sites": sites,
         "H_hat_final": h,
         "rss_mb": watch.start_end(),
     }
+
+
+def hold_descriptions(
+    slave: Any, state: np.ndarray, starts: np.ndarray, metrics: Path
+) -> list[str]:
+    """Each unplanned hold: when, why (the supervisor's reason, where metrics.json lists
+    the transition), the link's gap as it began and how long it lasted."""
+    t = slave.column("t_s").to_numpy()
+    gap = slave.column("link_gap_ms").to_numpy()
+    events = json.loads(metrics.read_text())["slave"]["safety"]["events"]
+    reasons = {round(e["t_s"], 3): e["reason"] for e in events if e["to"] == "HOLD"}
+    notes = []
+    for i in starts:
+        after = np.flatnonzero(state[i:] != HOLD)
+        end = i + (after[0] if len(after) else len(state) - i)
+        why = reasons.get(round(float(t[i]), 3), "reason not listed")
+        held_ms = 1e3 * (t[end - 1] - t[i])
+        notes.append(f"{why} at {t[i]:.3f} s (link gap {gap[i]:.0f} ms), held {held_ms:.0f} ms")
+    return notes
 
 
 def bare_pacer(seconds: float) -> dict[str, Any]:
@@ -480,7 +501,7 @@ def summarise(
             f"{r['unplanned_holds']}, misses {100 * worst['miss_rate']:.3f} % "
             f"({worst['site_misses_with_machine_stall']} of {worst['site_misses']} during "
             f"probe stalls {worst['probe_stalls_ms'][:6]} ms), tick 0 "
-            f"{r['tick0_after_start_s']:.2f} s",
+            f"{r['tick0_after_start_s']:.2f} s" + "".join(f"; HOLD: {h}" for h in r["holds"]),
             flush=True,
         )
     return out
@@ -573,7 +594,8 @@ def main(argv: list[str] | None = None) -> int:
                 f"{role} {100 * x['miss_rate']:.3f} % ({x['site_misses_with_machine_stall']} of "
                 f"{x['site_misses']} during machine stalls)"
                 for role, x in r["sites"].items()
-            ),
+            )
+            + "".join(f"; HOLD: {h}" for h in r["holds"]),
             flush=True,
         )
     if args.json:
