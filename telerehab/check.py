@@ -26,10 +26,12 @@ _RANK = {OK: 0, MARGINAL: 1, NO: 2}
 
 # the in-process engine's wall time per tick (master + link + slave) [µs] up to which a live
 # session's targets held, and beyond which they failed, on a 2-vCPU VM (docs/BENCHMARKS.md):
-# at 42 µs every run stayed in RUN with work p99 < 200 µs and misses < 0.1 %; at 107-154 µs
-# no run held unplanned, but the loops missed ~1 % of their deadlines (work p99 200-330 µs);
-# at 181-193 µs they missed 19-54 %, and the slave was DEGRADED 16-45 % of the run
-ENGINE_OK_US = 80.0
+# at 42 µs every run stayed in RUN with work p99 < 200 µs and misses < 0.1 %; at 78-83 µs
+# no run held unplanned and misses stayed < 0.1 %, but work p99 was 226-252 µs and tick 0
+# came ~1 s after the start; at 107-154 µs the loops missed ~1 % of their deadlines (work
+# p99 200-330 µs); at 181-193 µs they missed 19-54 %, and the slave was DEGRADED 16-45 % of
+# the run. OK is set between the 42 and the 78 µs rounds.
+ENGINE_OK_US = 60.0
 ENGINE_MARGINAL_US = 160.0
 # a bare loop's share of ticks that end after the next one is due: up to OK, a session's own
 # loops can keep 1 kHz; past MARGINAL the host alone makes them miss
@@ -113,9 +115,10 @@ def judge_engine(us_per_tick: float) -> Finding:
         return Finding(
             name, measured, MARGINAL,
             "a live site's tick costs 2-3x its share of this, with four processes on the "
-            f"CPUs: above {ENGINE_OK_US:.0f} µs (between the 42 and the 107-154 µs rounds of "
-            "docs/BENCHMARKS.md) its work p99 nears 200 µs; expect ~1 % of deadlines missed "
-            "and some DEGRADED ticks (no holds were measured there)",
+            f"CPUs: above {ENGINE_OK_US:.0f} µs its work p99 passes 200 µs (226-252 µs were "
+            "measured at 78-83 µs, where misses stayed < 0.1 %); at 107-154 µs expect ~1 % "
+            "of deadlines missed and some DEGRADED ticks (no holds were measured in either; "
+            "docs/BENCHMARKS.md)",
         )  # fmt: skip
     return Finding(
         name, measured, NO,

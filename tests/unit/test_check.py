@@ -41,9 +41,10 @@ def loop_summary(ticks: int, misses: int, late_p99_us: float = 9.0) -> dict:
 
 @pytest.mark.parametrize(
     ("us", "verdict"),
-    # the quiet VM, the slow VM of the eighth and ninth sessions, the 4.5x slower one
-    [(42.5, OK), (80.0, OK), (80.1, MARGINAL), (107.0, MARGINAL), (160.0, MARGINAL),
-     (193.0, NO)],
+    # the quiet VM, the thirteenth session's, the slow VM of the eighth and ninth sessions,
+    # the 4.5x slower one
+    [(42.5, OK), (60.0, OK), (60.1, MARGINAL), (80.0, MARGINAL), (107.0, MARGINAL),
+     (160.0, MARGINAL), (193.0, NO)],
 )  # fmt: skip
 def test_engine_speed_verdicts(us: float, verdict: str) -> None:
     f = judge_engine(us)
