@@ -30,10 +30,11 @@ _M_ARENA_MAX = -8
 
 
 # numpy's OpenBLAS starts a thread per CPU when numpy is imported, and on a 2-CPU VM that
-# thread spun ~0.1 s of CPU during the import (0.35 → 0.25 s of CPU to `import numpy`): four
-# programs starting at once spend it on the CPUs that bring tick 0 (1.10-1.28 → 0.83-1.17 s
-# after the start, 4 alternated pairs). The programs only multiply 2x2 matrices, which
-# OpenBLAS never splits between threads, so one thread changes no result.
+# thread spun ~0.1 s of CPU during the import (0.35 → 0.25 s of CPU to `import numpy`): the
+# five processes of `telerehab run`, starting at once, spend it on the CPUs that bring tick 0
+# (0.85-1.09 → 0.74-0.88 s after the start, 6 alternated pairs; docs/BENCHMARKS.md). The
+# programs only multiply 2x2 matrices, which OpenBLAS never splits between threads, so one
+# thread changes no result.
 BLAS_THREADS_VAR = "OPENBLAS_NUM_THREADS"
 
 

@@ -50,9 +50,20 @@ def _run(code: str, arg: str, env: dict[str, str]) -> str:
     return done.stdout.strip().splitlines()[-1]
 
 
+# what OpenBLAS reads for its thread count, in its order
+THREAD_VARS = (BLAS_THREADS_VAR, "GOTO_NUM_THREADS", "OMP_NUM_THREADS")
+
+
 def _env(**extra: str) -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items() if k != BLAS_THREADS_VAR}
+    env = {k: v for k, v in os.environ.items() if k not in THREAD_VARS}
     return {**env, **extra}
+
+
+def _cpus() -> int:
+    """The CPUs this process may run on (what OpenBLAS counts on Linux)."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
 
 
 @pytest.mark.parametrize("module", PROGRAMS)
@@ -65,7 +76,7 @@ def test_a_users_choice_stands() -> None:
 
 
 @pytest.mark.skipif(not os.path.isdir("/proc/self/task"), reason="counts threads in /proc")
-@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="OpenBLAS starts no thread on 1 CPU")
+@pytest.mark.skipif(_cpus() < 2, reason="OpenBLAS starts no thread on 1 CPU")
 def test_numpy_then_starts_no_thread_beside_the_main_one() -> None:
     assert int(_run(THREADS, "default", _env())) > 1  # what the call avoids
     assert int(_run(THREADS, "one", _env())) == 1
