@@ -117,8 +117,8 @@ def judge_engine(us_per_tick: float) -> Finding:
             "a live site's tick costs 2-3x its share of this, with four processes on the "
             f"CPUs: above {ENGINE_OK_US:.0f} µs its work p99 passes 200 µs (226-252 µs were "
             "measured at 78-83 µs, where misses stayed < 0.1 %); at 107-154 µs expect ~1 % "
-            "of deadlines missed and some DEGRADED ticks (no holds were measured in either; "
-            "docs/BENCHMARKS.md)",
+            "of deadlines missed and some DEGRADED ticks (no unplanned hold in the 10 s runs "
+            "of either; at 119-122 µs two 10-minute runs held once each; docs/BENCHMARKS.md)",
         )  # fmt: skip
     return Finding(
         name, measured, NO,
