@@ -349,7 +349,8 @@ def figures(
     # the end of a run brakes (STOPPED); a HOLD before that is unplanned
     holds = np.flatnonzero((state == HOLD) & (np.roll(state, 1) != HOLD))
     share = {name: float(np.mean(state == i)) for i, name in enumerate(SAFETY_STATES)}
-    hold_notes = hold_descriptions(slave, state, holds, out / "metrics.json")
+    merged = json.loads((out / "metrics.json").read_text())["slave"]
+    hold_notes = hold_descriptions(slave, state, holds, merged["safety"]["events"])
     sites = {}
     for role in ("master", "slave"):
         t = json.loads((out / role / f"{role}.json").read_text())["timing"]
@@ -366,7 +367,6 @@ def figures(
             sites[role].update(machine_share(arrays, probe))
         if role == "master":
             tick0_s = (t["tick0_mono_ns"] - started_ns) / 1e9
-    h = json.loads((out / "metrics.json").read_text())["slave"]["H_hat_final"]
     return {
         "tick0_after_start_s": tick0_s,
         "ticks": n,
@@ -374,19 +374,18 @@ def figures(
         "holds": hold_notes,
         "share": share,
         "sites": sites,
-        "H_hat_final": h,
+        "H_hat_final": merged["H_hat_final"],
         "rss_mb": watch.start_end(),
     }
 
 
 def hold_descriptions(
-    slave: Any, state: np.ndarray, starts: np.ndarray, metrics: Path
+    slave: Any, state: np.ndarray, starts: np.ndarray, events: list[dict[str, Any]]
 ) -> list[str]:
-    """Each unplanned hold: when, why (the supervisor's reason, where metrics.json lists
-    the transition), the link's gap as it began and how long it lasted."""
+    """Each unplanned hold: when, why (the supervisor's reason, where metrics.json's
+    `events` list the transition), the link's gap as it began and how long it lasted."""
     t = slave.column("t_s").to_numpy()
     gap = slave.column("link_gap_ms").to_numpy()
-    events = json.loads(metrics.read_text())["slave"]["safety"]["events"]
     reasons = {round(e["t_s"], 3): e["reason"] for e in events if e["to"] == "HOLD"}
     notes = []
     for i in starts:

@@ -11,6 +11,7 @@ import textwrap
 
 import pytest
 
+from telerehab.check import usable_cpus
 from telerehab_runtime.realtime import BLAS_THREADS_VAR
 
 PROGRAMS = ["telerehab.cli", "master_site.__main__", "slave_site.__main__", "netem.__main__"]
@@ -59,13 +60,6 @@ def _env(**extra: str) -> dict[str, str]:
     return {**env, **extra}
 
 
-def _cpus() -> int:
-    """The CPUs this process may run on (what OpenBLAS counts on Linux)."""
-    if hasattr(os, "sched_getaffinity"):
-        return len(os.sched_getaffinity(0))
-    return os.cpu_count() or 1
-
-
 @pytest.mark.parametrize("module", PROGRAMS)
 def test_each_program_asks_for_one_thread_before_numpy_comes_in(module: str) -> None:
     assert _run(ENTRY, module, _env()) == "False 1"
@@ -76,7 +70,8 @@ def test_a_users_choice_stands() -> None:
 
 
 @pytest.mark.skipif(not os.path.isdir("/proc/self/task"), reason="counts threads in /proc")
-@pytest.mark.skipif(_cpus() < 2, reason="OpenBLAS starts no thread on 1 CPU")
+# (OpenBLAS counts the CPUs this process may run on, as usable_cpus does)
+@pytest.mark.skipif(usable_cpus()[0] < 2, reason="OpenBLAS starts no thread on 1 CPU")
 def test_numpy_then_starts_no_thread_beside_the_main_one() -> None:
     assert int(_run(THREADS, "default", _env())) > 1  # what the call avoids
     assert int(_run(THREADS, "one", _env())) == 1
