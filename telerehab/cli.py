@@ -256,7 +256,7 @@ def _zenoh_client(args: argparse.Namespace) -> Any:
     for endpoint in args.connect:
         check_endpoint(endpoint, "-e/--connect")
     return open_session(
-        ZenohOptions(mode="client", connect=tuple(args.connect), connect_timeout_s=args.timeout)
+        ZenohOptions.observer(connect=tuple(args.connect), connect_timeout_s=args.timeout)
     )
 
 

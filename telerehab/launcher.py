@@ -456,7 +456,7 @@ def _status_watch(launch: Launch, stop: threading.Event) -> None:
         return t
 
     keys = Keys(launch.opts.session)
-    opts = ZenohOptions(mode="client", connect=(launch.endpoint,))
+    opts = ZenohOptions.observer(connect=(launch.endpoint,))
     session = open_session(opts)
     try:
         session.declare_subscriber(keys.status("*"), on_status)

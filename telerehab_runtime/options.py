@@ -150,8 +150,8 @@ def add_zenoh_args(p: argparse.ArgumentParser, default_mode: str) -> None:
     g.add_argument(
         "--no-low-latency",
         action="store_true",
-        help="use Zenoh's default transport instead of the low-latency one "
-        "(every process of a session must agree)",
+        help="use Zenoh's default transport instead of the low-latency one (a link is "
+        "low-latency only when both ends ask for it)",
     )
 
 

@@ -37,7 +37,8 @@ class ZenohOptions:
     listen: tuple[str, ...] = ()
     # endpoints to connect to
     connect: tuple[str, ...] = ()
-    # Zenoh's low-latency unicast transport (every process of a session must agree)
+    # Zenoh's low-latency unicast transport, for the sites and the relay (a link is
+    # low-latency only when both ends ask for it; see `observer` for everyone else)
     low_latency: bool = True
     # multicast scouting (off: explicit endpoints only)
     multicast_scouting: bool = False
@@ -49,6 +50,23 @@ class ZenohOptions:
     config_file: str | None = None
     # how long open() keeps trying the connect endpoints (a client fails without a router) [s]
     connect_timeout_s: float = 30.0
+
+    @classmethod
+    def observer(cls, **fields: Any) -> ZenohOptions:
+        """Options for a process that watches or steers a session but is not on its control
+        path: the viewer bridge, the launcher's status table, `telerehab netem`. A client of
+        Zenoh's queued transport, not the low-latency one.
+
+        A low-latency link has no queue: the router writes each sample it forwards to the
+        link's socket and waits while the socket is full, in the task that reads the link
+        the sample came on. The sites' telemetry comes on the links that carry their states,
+        so a bridge that fell behind stopped the relay's reading of both sites (and its own
+        loop, which puts its statistics there too) until it drained: silences of 0.3-0.9 s
+        in both directions on a slow host, each a HOLD (docs/BENCHMARKS.md, "A viewer that
+        fell behind held up the link"). On a queued link the router drops what does not fit
+        (DROP congestion control: 1 ms of waiting at most, then none while it stays full)."""
+        fields.setdefault("mode", "client")
+        return cls(**fields, low_latency=False)
 
 
 # link protocols of zenoh 1.x; the ones whose address is HOST:PORT

@@ -440,7 +440,9 @@ def bridge_from_args(
         cfg,
         spec,
         session=args.session,
-        zenoh_opts=ZenohOptions(
+        # never on the low-latency transport: a bridge that falls behind must not hold up
+        # the relay (ZenohOptions.observer)
+        zenoh_opts=ZenohOptions.observer(
             mode="peer" if args.listen else "client",
             listen=tuple(args.listen),
             connect=tuple(args.connect),
