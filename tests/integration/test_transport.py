@@ -82,8 +82,8 @@ threading.Event().wait()
 """
 # per put beside each control sample: below a batch (64 kB), so Zenoh never fragments it
 BULK = 32_000
-# how long the watcher stays stopped: a few times what fills the sockets to it (~10 MB of
-# kernel buffers at BULK per ms) [s]
+# how long the watcher stays stopped: a few times what fills the sockets to it (~4 MB, 125
+# puts of BULK, ~0.2 s here) [s]
 STALL_S = 1.5
 
 
