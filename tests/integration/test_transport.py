@@ -70,11 +70,11 @@ def test_the_shared_memory_probe_sees_zenohs_default() -> None:
 
 # a watcher that never reads: it subscribes to the bulk key, says ready, and sleeps
 WATCHER = """
-import sys, threading
+import dataclasses, sys, threading
 from telerehab_runtime.transport import READY_PREFIX, ZenohOptions, open_session
 opts = ZenohOptions.observer(connect=(sys.argv[1],))
 if sys.argv[2] == "low-latency":
-    opts = ZenohOptions(mode=opts.mode, connect=opts.connect)
+    opts = dataclasses.replace(opts, low_latency=True)
 session = open_session(opts)
 session.declare_subscriber("transport_test/bulk", lambda sample: None)
 print(READY_PREFIX, "role=watcher", flush=True)
