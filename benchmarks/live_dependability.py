@@ -13,15 +13,20 @@ Baselines, measured in the same run:
 - a bare 1 kHz `Pacer` loop with no work and no Zenoh, alone for 3 s before each case
   (`baseline`), the floor of this machine's timing, and `telerehab check`'s verdict then
   (its loop in SCHED_FIFO, 3 s);
-- the same loop as a probe *beside* every run (SCHED_FIFO where permitted, no spin: ~5 % of a
-  CPU): when it wakes more than 1 ms late, the machine stalled. A site's deadline miss that
-  overlaps a probe stall (±1 ms) is counted as the machine's; the rest as the stack's own;
+- the same loop as a probe *beside* every run, one pinned to each CPU (SCHED_FIFO where
+  permitted, no spin: ~5 % of a CPU each): when one wakes more than 1 ms late, the machine
+  stalled (a VM's host may stop one of its CPUs alone: an unpinned probe on the other one
+  would not see it). A site's deadline miss that overlaps a probe stall (±1 ms) is counted as
+  the machine's; the rest as the stack's own;
+- the CPU time the VM's host took from it during each run (/proc/stat's `steal`, summed over
+  the CPUs; 0 on bare metal or where the hypervisor does not report it);
 - the in-process engine's Ĥ at the same duration (the live Ĥ is compared with it).
 
 Per case it prints: unplanned HOLDs (any HOLD before the end of the run), % of slave ticks in
 RUN / DEGRADED / HOLD (worst run and median), deadline-miss rate (worst site of each run) with
-the probe's and the share not explained by a machine stall, period jitter p99, control-thread
-work p50 / p99, tick 0 after the command started, Ĥ, and the processes' RSS at start and end.
+the probes' and the share not explained by a machine stall, the host's steal, period jitter
+p99, control-thread work p50 / p99, tick 0 after the command started, Ĥ, and the processes'
+RSS at start and end.
 `--long-minutes M` adds one `run` of M minutes that samples every process's RSS over time
 (the memory must stay flat after start-up).
 
@@ -142,10 +147,13 @@ class RssWatch:
 
 
 PROBE_CODE = """
-import signal, sys, time
+import os, signal, sys, time
 import numpy as np
 from telerehab_runtime.clock import Pacer
 from telerehab_runtime.realtime import make_realtime
+cpu = int(sys.argv[2])
+if cpu >= 0:
+    os.sched_setaffinity(0, {cpu})
 make_realtime(10)
 stop = []
 signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
@@ -164,13 +172,30 @@ PROBE_STALL_NS = 1_000_000
 PROBE_SLACK_NS = 1_000_000
 
 
-class Probe:
-    """A bare 1 kHz loop beside a run: when the machine stalls, it shows."""
+def usable_cpus() -> list[int]:
+    """The CPUs this process may run on (one probe is pinned to each)."""
+    return sorted(os.sched_getaffinity(0))
 
-    def __init__(self, path: Path) -> None:
+
+def steal_ms() -> float:
+    """Time the hypervisor gave this VM's CPUs to others so far, summed over the CPUs [ms]:
+    /proc/stat's `steal` (its 8th figure), in USER_HZ ticks. 0 where not reported."""
+    try:
+        fields = Path("/proc/stat").read_text().split("\n", 1)[0].split()
+    except OSError:
+        return 0.0
+    ticks = int(fields[8]) if len(fields) > 8 else 0
+    return 1e3 * ticks / os.sysconf("SC_CLK_TCK")
+
+
+class Probe:
+    """A bare 1 kHz loop beside a run, pinned to one CPU (`cpu`, or unpinned: -1): when the
+    VM stops that CPU, or something takes it, it shows."""
+
+    def __init__(self, path: Path, cpu: int = -1) -> None:
         self.path = path
         self.popen = subprocess.Popen(
-            [sys.executable, "-c", PROBE_CODE, str(path)],
+            [sys.executable, "-c", PROBE_CODE, str(path), str(cpu)],
             cwd=REPO,
             stdout=subprocess.PIPE,
             text=True,
@@ -190,31 +215,39 @@ class Probe:
         return {"deadline_ns": deadline, "start_ns": starts}
 
 
-def machine_share(site: dict[str, np.ndarray], probe: dict[str, np.ndarray]) -> dict[str, Any]:
-    """The probe's misses over the site's run, and how many of the site's misses overlap a
-    machine stall (the probe more than PROBE_STALL_NS late, ± PROBE_SLACK_NS)."""
+def machine_share(
+    site: dict[str, np.ndarray], probes: list[dict[str, np.ndarray]]
+) -> dict[str, Any]:
+    """The probes' misses over the site's run (the worst probe's rate), and how many of the
+    site's misses overlap a machine stall: any probe more than PROBE_STALL_NS late,
+    ± PROBE_SLACK_NS (a probe pinned to each CPU: the VM may stop one CPU alone)."""
     period = 1_000_000
     first, last = site["deadline_ns"][0], site["deadline_ns"][-1]
-    inside = (probe["deadline_ns"] >= first) & (probe["deadline_ns"] <= last)
-    p_late = probe["start_ns"][inside] - probe["deadline_ns"][inside]
-    stalled = p_late > PROBE_STALL_NS
-    s0 = probe["deadline_ns"][inside][stalled] - PROBE_SLACK_NS
-    s1 = probe["start_ns"][inside][stalled] + PROBE_SLACK_NS
-    # one stall is a run of late probe ticks: its worst lateness
-    idx = np.flatnonzero(stalled)
-    runs = np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1) if len(idx) else []
-    stalls_ms = [round(float(p_late[r].max()) / 1e6, 1) for r in runs]
+    rates, stalls_ms, s0, s1 = [], [], [], []
+    for probe in probes:
+        inside = (probe["deadline_ns"] >= first) & (probe["deadline_ns"] <= last)
+        p_late = probe["start_ns"][inside] - probe["deadline_ns"][inside]
+        rates.append(float(np.mean(p_late > period)) if len(p_late) else 0.0)
+        stalled = p_late > PROBE_STALL_NS
+        s0.append(probe["deadline_ns"][inside][stalled] - PROBE_SLACK_NS)
+        s1.append(probe["start_ns"][inside][stalled] + PROBE_SLACK_NS)
+        # one stall is a run of late probe ticks: its worst lateness
+        idx = np.flatnonzero(stalled)
+        runs = np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1) if len(idx) else []
+        stalls_ms += [round(float(p_late[r].max()) / 1e6, 1) for r in runs]
+    order = np.argsort(np.concatenate(s0), kind="stable")
+    begin, end = np.concatenate(s0)[order], np.concatenate(s1)[order]
     missed = site["end_ns"] > site["deadline_ns"] + period
     a, b = site["deadline_ns"][missed], site["end_ns"][missed]
     explained = 0
-    if len(s0) and len(a):
-        reach = np.maximum.accumulate(s1)
-        idx = np.searchsorted(s0, b, side="right")  # stalls that begin before the miss ends
+    if len(begin) and len(a):
+        reach = np.maximum.accumulate(end)
+        idx = np.searchsorted(begin, b, side="right")  # stalls that begin before the miss ends
         explained = int(np.sum((idx > 0) & (reach[np.maximum(idx - 1, 0)] >= a)))
     n_missed = int(missed.sum())
     return {
-        "probe_miss_rate": float(np.mean(p_late > period)) if len(p_late) else 0.0,
-        "probe_stalls_ms": stalls_ms[:20],
+        "probe_miss_rate": max(rates, default=0.0),
+        "probe_stalls_ms": sorted(stalls_ms, reverse=True)[:20],
         "site_misses": n_missed,
         "site_misses_with_machine_stall": explained,
         "own_miss_rate": (n_missed - explained) / max(len(missed), 1),
@@ -338,9 +371,9 @@ def run_case_by_hand(out: Path, duration: float, watch: RssWatch) -> int:
 
 
 def figures(
-    out: Path, watch: RssWatch, started_ns: int, probe: dict[str, np.ndarray] | None
+    out: Path, watch: RssWatch, started_ns: int, probes: list[dict[str, np.ndarray]] | None
 ) -> dict[str, Any]:
-    """What one run shows, from its own outputs (and the probe's ticks beside it)."""
+    """What one run shows, from its own outputs (and the probes' ticks beside it)."""
     import pyarrow.parquet as pq
 
     slave = pq.read_table(out / "slave" / "slave.parquet")
@@ -361,10 +394,10 @@ def figures(
             "work_p99_us": t["work_us"]["p99"],
             "stalls": t["stall_count"],
         }
-        if probe is not None:
+        if probes is not None:
             times = pq.read_table(out / role / f"{role}_timing.parquet")
             arrays = {c: times.column(c).to_numpy() for c in times.column_names}
-            sites[role].update(machine_share(arrays, probe))
+            sites[role].update(machine_share(arrays, probes))
         if role == "master":
             tick0_s = (t["tick0_mono_ns"] - started_ns) / 1e9
     return {
@@ -440,6 +473,7 @@ def summarise(
     run_share = [r["share"]["RUN"] for r in runs]
     holds = [r["unplanned_holds"] for r in runs]
     tick0 = [r["tick0_after_start_s"] for r in runs]
+    steal = [r["steal_ms"] for r in runs]
     h_err = [max(abs(h - 2.0) / 2.0 for h in r["H_hat_final"]) for r in runs]
 
     def spread(x: list[float], scale: float = 1.0) -> dict[str, float]:
@@ -454,6 +488,7 @@ def summarise(
         "miss_rate_pct": spread(worst_miss, 100),
         "own_miss_rate_pct": spread(own_miss, 100),
         "probe_miss_rate_pct": spread(probe_miss, 100),
+        "steal_ms": spread(steal),
         "jitter_p99_us": spread(jitter),
         "work_p50_us_worst": max(work50),
         "work_p99_us": spread(work99),
@@ -471,8 +506,9 @@ def summarise(
         f"runs  RUN % worst {out['RUN_pct']['worst']:.2f} median {out['RUN_pct']['median']:.2f}  "
         f"DEGRADED % worst {out['DEGRADED_pct_worst']:.2f}\n"
         f"             misses % median {m['median']:.3f} worst {m['worst']:.3f}; not during a "
-        f"machine stall: median {o['median']:.3f} worst {o['worst']:.3f}; the probe beside: "
-        f"median {pr['median']:.3f} worst {pr['worst']:.3f} (bare loop alone "
+        f"machine stall: median {o['median']:.3f} worst {o['worst']:.3f}; the probes beside: "
+        f"median {pr['median']:.3f} worst {pr['worst']:.3f}; the host's steal: median "
+        f"{out['steal_ms']['median']:.0f} worst {out['steal_ms']['worst']:.0f} ms (bare loop alone "
         f"{100 * base['miss_rate']:.3f}; CPU speed {base['python_loop_ms']:.0f} ms per 10^6 "
         f"loop iterations, the engine in process {base['engine_tick_us']:.0f} µs per tick; "
         f"telerehab check: {base['check']['verdict']}, its loop in SCHED_FIFO missed "
@@ -499,7 +535,8 @@ def summarise(
             f"               run {i}: RUN {100 * r['share']['RUN']:.2f} %, holds "
             f"{r['unplanned_holds']}, misses {100 * worst['miss_rate']:.3f} % "
             f"({worst['site_misses_with_machine_stall']} of {worst['site_misses']} during "
-            f"probe stalls {worst['probe_stalls_ms'][:6]} ms), tick 0 "
+            f"probe stalls {worst['probe_stalls_ms'][:6]} ms; steal {r['steal_ms']:.0f} ms), "
+            "tick 0 "
             f"{r['tick0_after_start_s']:.2f} s" + "".join(f"; HOLD: {h}" for h in r["holds"]),
             flush=True,
         )
@@ -507,15 +544,17 @@ def summarise(
 
 
 def one_run(case: str, out: Path, duration: float, watch: RssWatch) -> dict[str, Any]:
-    probe = Probe(out.with_suffix(".probe.npy"))
+    probes = [Probe(out.with_suffix(f".probe{cpu}.npy"), cpu) for cpu in usable_cpus()]
+    stolen = steal_ms()
     try:
         if case.startswith("run"):
             started = run_case_launcher(out, duration, watch)
         else:
             started = run_case_by_hand(out, duration, watch)
     finally:
-        ticks = probe.stop()
-    return figures(out, watch, started, ticks)
+        stolen = steal_ms() - stolen
+        ticks = [p.stop() for p in probes]
+    return {**figures(out, watch, started, ticks), "steal_ms": stolen}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -594,6 +633,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"{x['site_misses']} during machine stalls)"
                 for role, x in r["sites"].items()
             )
+            + f"; the host's steal {r['steal_ms']:.0f} ms"
             + "".join(f"; HOLD: {h}" for h in r["holds"]),
             flush=True,
         )
