@@ -430,6 +430,21 @@ def _cmd_router(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from telerehab.replay import describe, replay_run
+
+    out = Path(args.dir)
+    if not (out / "master").is_dir() or not (out / "slave").is_dir():
+        raise ConfigError(
+            f"replay: {out} needs the sites' folders master/ and slave/, as `telerehab run "
+            "--out` or each site's --out wrote them"
+        )
+    report = replay_run(out, ideal=not args.no_ideal)
+    for line in describe(report):
+        print(line)
+    return 0 if report.identical else 1
+
+
 def _cmd_merge(args: argparse.Namespace) -> int:
     from telerehab.console import make_console
     from telerehab.merge import merge_run
@@ -767,6 +782,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("dir", metavar="DIR")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.set_defaults(func=_cmd_merge)
+
+    p = sub.add_parser(
+        "replay",
+        help="replay a run's arrivals through the pure cores and compare the traces",
+        description="Feed the master and slave cores, in process, the peer samples each "
+        "site's trace says it held at each tick (the slave's master_seq, the master's "
+        "fb_seq), and compare every column of both traces with the run's, bit for bit. A "
+        "live run is the model fed its arrivals: what the link and the machine changed is "
+        "only when each sample came. Prints the first difference if any, and Ĥ of the run, "
+        "of the replay and over an ideal link. Exit status 0: identical; 1: they differ "
+        "(or a site's replay could not go on: a peer restarted).",
+        epilog="Example: telerehab replay out/run",
+    )
+    p.add_argument("dir", metavar="DIR", help="a run folder: master/ and slave/ inside")
+    p.add_argument("--no-ideal", action="store_true", help="skip the replay over an ideal link (Ĥ)")
+    p.set_defaults(func=_cmd_replay)
 
     p = sub.add_parser(
         "viz",

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -145,3 +146,111 @@ def run_inproc(
     master.finish(False)
     slave.finish(False)
     return RunResult(cfg, master, slave, channels, time.perf_counter() - start)
+
+
+# `replay_arrivals` hands its sink the trace rows every this many ticks of a site
+SINK_EVERY = 1000
+
+
+@dataclass
+class ArrivalReplay:
+    """The two cores after `replay_arrivals`, and how far each got."""
+
+    master: MasterCore
+    slave: SlaveCore
+    # ticks stepped per site (the length of its replayed trace)
+    ticks: dict[str, int]
+    # why a site's replay ended before its recorded ticks (None: it replayed them all)
+    cut: dict[str, str | None]
+
+
+def replay_arrivals(
+    cfg: Config,
+    trajectory: Trajectory,
+    slave_gets: Sequence[int],
+    master_gets: Sequence[int],
+    slave_stop_tick: int | None = None,
+    sink: Callable[[str, list[tuple[float, ...]]], None] | None = None,
+) -> ArrivalReplay:
+    """Both cores in process, each fed at every tick the peer sample a run's trace says it
+    held then: `slave_gets[k]` is the seq of the master sample the slave applied at its tick
+    k (-1: none yet; the trace's `master_seq`), `master_gets[k]` the slave sample the master
+    applied (`fb_seq`). A sample that became the newest at tick k is offered at tick k, as
+    the site's control thread offers what arrived since its last tick; its send time is
+    made its arrival time, so the age check the run already passed is not judged again on
+    the replay's clock. `slave_stop_tick`: the tick at which the slave's supervisor saw a
+    stop request (Ctrl-C). `sink(role, rows)`, if given, takes each site's trace rows as
+    they are made, every SINK_EVERY ticks, and the cores' traces keep none of them (an hour's
+    run replays in bounded memory).
+
+    The two sites' ticks are not in step: a live site that stalled applies at its tick k a
+    sample its peer sent at tick k + 3. So each site runs its next tick as soon as the
+    sample it needs exists (a record depends only on its site's state, made as the tick
+    before ends). A site replays as many ticks as its sequence lists, and stops early where
+    it would need a sample its peer's replay cannot make: one from past the end of the
+    peer's trace, or one older than the newest it holds (the peer restarted: a new boot
+    counts from 0)."""
+    cores: dict[str, MasterCore | SlaveCore] = {
+        "master": MasterCore(cfg, trajectory),
+        "slave": SlaveCore(cfg, trajectory),
+    }
+    gets = {"master": master_gets, "slave": slave_gets}
+    peer = {"master": "slave", "slave": "master"}
+    dt_ns = cfg.run.dt_ns
+    # each site's records from seq `base[role]` on (older ones no longer needed: the peer
+    # holds a newer one, and an older one would end its replay)
+    sent: dict[str, list[Any]] = {role: [] for role in cores}
+    base = {role: 0 for role in cores}
+    cut: dict[str, str | None] = {role: None for role in cores}
+    held = {role: -1 for role in cores}  # the seq of the peer sample each replay holds
+    for role, core in cores.items():
+        if len(gets[role]):
+            sent[role].append(core.state_record(0))
+
+    def runnable(role: str) -> bool:
+        return cut[role] is None and cores[role].k < len(gets[role])
+
+    while any(runnable(role) for role in cores):
+        progressed = False
+        for role, core in cores.items():
+            if not runnable(role):
+                continue
+            k, other = core.k, peer[role]
+            seq = int(gets[role][k])
+            made = base[other] + len(sent[other])  # the peer's records made so far
+            if seq != held[role] and seq >= made:
+                if runnable(other):
+                    continue  # the peer has not sent it yet: run the peer first
+                where = "trace" if cut[other] is None else "replay, which stopped"
+                cut[role] = f"at tick {k} it held {other} sample {seq}, past the {other}'s {where}"
+                continue
+            if seq < held[role]:
+                cut[role] = f"at tick {k} it held {other} sample {seq} after {held[role]}"
+                continue
+            now = k * dt_ns
+            if seq != held[role]:
+                record = sent[other][seq - base[other]]
+                core.receive_record(record._replace(t_send_ns=now), now)
+                held[role] = seq
+                if seq - base[other] > 1024:  # forget what neither site can need again
+                    del sent[other][: seq - base[other]]
+                    base[other] = seq
+            if role == "slave" and k == slave_stop_tick:
+                core.request_stop()
+            core.step()
+            if sink is not None and core.k % SINK_EVERY == 0:
+                sink(role, core.trace.drain())
+            if core.k < len(gets[role]):
+                sent[role].append(core.state_record(core.k * dt_ns))
+            progressed = True
+        if not progressed:
+            for role in cores:
+                if runnable(role):
+                    cut[role] = f"at tick {cores[role].k} each site waited for the other"
+            break
+    if sink is not None:
+        for role, core in cores.items():
+            sink(role, core.trace.drain())
+    master, slave = cores["master"], cores["slave"]
+    assert isinstance(master, MasterCore) and isinstance(slave, SlaveCore)
+    return ArrivalReplay(master, slave, {"master": master.k, "slave": slave.k}, cut)

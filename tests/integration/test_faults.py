@@ -28,6 +28,7 @@ import zenoh
 
 from common.config import SafetyConfig
 from common.protocol import SAFETY_STATES, Keys
+from telerehab.replay import describe, replay_run
 from telerehab_runtime.tracefile import read_trace
 from telerehab_runtime.transport import ZenohOptions, open_session
 from tests.host_probe import host_assert
@@ -178,6 +179,19 @@ def longest_gap(s: dict[str, np.ndarray], after: int, until: int | None = None) 
     return int(np.max(np.diff(fresh)))
 
 
+def assert_replays(tmp: Path, *cut: str) -> None:
+    """Whatever the fault did, the sites were their pure cores fed the samples their traces
+    say they held: replayed in process, both traces come back bit for bit (`telerehab
+    replay`). `cut`: a site's replay may stop early for one of these reasons (its peer's
+    trace ends before the samples it held: a killed peer; or they go back: a restarted one)."""
+    report = replay_run(tmp, ideal=False)
+    assert all(d is None for d in report.differences.values()), describe(report)
+    for reason in report.cut.values():
+        assert reason is None or any(c in reason for c in cut), describe(report)
+    if not cut:
+        assert report.identical, describe(report)
+
+
 @pytest.fixture
 def watch_factory():
     made: list[StatusWatch] = []
@@ -206,6 +220,7 @@ def test_kill_9_of_the_master(procs: Processes, tmp_path: Path, watch_factory) -
     killed_at = int(s["master_seq"][fresh])
     assert master.num_rows >= killed_at - 1000
     assert master.num_rows > 1500
+    assert_replays(tmp_path, "past the master's trace")
 
 
 def test_kill_9_of_the_relay(procs: Processes, tmp_path: Path, watch_factory) -> None:
@@ -220,6 +235,7 @@ def test_kill_9_of_the_relay(procs: Processes, tmp_path: Path, watch_factory) ->
     assert hold - fresh == WATCHDOG_TICKS + 1
     master = json.loads((tmp_path / "master" / "master.json").read_text())
     assert master["completed"] and master["feedback"]["lost_ticks"] > 1000  # it kept running
+    assert_replays(tmp_path)
 
 
 def test_kill_9_of_the_slave(procs: Processes, tmp_path: Path, watch_factory) -> None:
@@ -238,6 +254,7 @@ def test_kill_9_of_the_slave(procs: Processes, tmp_path: Path, watch_factory) ->
     assert master["feedback"]["lost_ticks"] > 2000
     assert master["feedback"]["events"][-1]["feedback"] == "lost"
     assert read_trace(tmp_path / "master" / "master").num_rows == master["ticks"]
+    assert_replays(tmp_path, "past the slave's trace")
 
 
 def test_relay_frozen_for_50_ms_rides_through(
@@ -265,6 +282,7 @@ def test_relay_frozen_for_50_ms_rides_through(
     assert gap >= 20, f"longest link gap {gap} ms: the stall was not seen"
     host_assert(gap < WATCHDOG_TICKS, f"longest link gap {gap} ms; site loop stalls {stalls}")
     host_assert(not hold_onsets(s, stalls), f"held; site loop stalls {stalls}")
+    assert_replays(tmp_path)
 
 
 @pytest.mark.parametrize("role", ["netem", "master"])
@@ -296,6 +314,7 @@ def test_frozen_past_the_watchdog_holds_then_resumes_within_300_ms(
     began = read_trace(tmp_path / "slave" / "slave_timing").column("start_ns").to_numpy()
     back_ms = (int(began[back]) - cont_ns) / 1e6
     host_assert(back_ms <= LINK_BACK_WITHIN, f"link fresh {back_ms:.0f} ms after SIGCONT")
+    assert_replays(tmp_path)
 
 
 def test_relay_frozen_for_2_s_then_a_burst(procs: Processes, tmp_path: Path, watch_factory) -> None:
@@ -317,6 +336,7 @@ def test_relay_frozen_for_2_s_then_a_burst(procs: Processes, tmp_path: Path, wat
     # the stale burst after SIGCONT was never applied backwards in time
     applied = s["master_seq"][s["master_seq"] >= 0]
     assert np.all(np.diff(applied) >= 0)
+    assert_replays(tmp_path)
 
 
 def test_master_restarted_mid_run(procs: Processes, tmp_path: Path, watch_factory) -> None:
@@ -340,3 +360,6 @@ def test_master_restarted_mid_run(procs: Processes, tmp_path: Path, watch_factor
     site = json.loads((tmp_path / "slave" / "slave.json").read_text())
     reasons = [e["reason"] for e in site["safety"]["events"]]
     assert "watchdog" in reasons and "resume" in reasons
+    # the first master's part: the slave's replay stops where that master's trace ends (it
+    # was killed) or, if the trace holds every sample it sent, where the new master's begin
+    assert_replays(tmp_path, "past the master's trace", "after")

@@ -16,6 +16,7 @@ import pytest
 from rerun.chunk import RrdReader
 
 from common.protocol import SAFETY_STATES
+from telerehab.replay import describe, replay_run
 from telerehab.viz.logger import entity_paths
 from telerehab_runtime.tracefile import read_trace
 
@@ -90,6 +91,9 @@ def test_sigterm_ends_the_run_cleanly_with_every_output_readable(tmp_path: Path)
     master_ticks = json.loads((out / "master" / "master.json").read_text())["ticks"]
     assert merged.num_rows == max(slave["ticks"], master_ticks)
     assert SAFETY_STATES[int(merged.column("slave.safety").to_numpy()[-1])] == "STOPPED"
+    # the sites were the pure cores fed their arrivals, the stop request and wind-down too
+    replay = replay_run(out, ideal=False)
+    assert replay.identical, describe(replay)
     # the bridge's log is plain text, without Rerun's warning about the footer left out
     viz_log = (out / "viz.log").read_text()
     assert "\x1b[" not in viz_log and "write_footer" not in viz_log, viz_log
