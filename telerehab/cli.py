@@ -430,15 +430,21 @@ def _cmd_router(args: argparse.Namespace) -> int:
     return 0
 
 
+def _sites_folder(path: str, command: str, also: str = "") -> Path:
+    """A run folder with the sites' subfolders, or the ConfigError that says what it lacks."""
+    out = Path(path)
+    if not (out / "master").is_dir() or not (out / "slave").is_dir():
+        raise ConfigError(
+            f"{command}: {out} needs the sites' folders master/ and slave/{also}, as each "
+            "process wrote them with --out (`telerehab run --out` writes all of them)"
+        )
+    return out
+
+
 def _cmd_replay(args: argparse.Namespace) -> int:
     from telerehab.replay import describe, replay_run
 
-    out = Path(args.dir)
-    if not (out / "master").is_dir() or not (out / "slave").is_dir():
-        raise ConfigError(
-            f"replay: {out} needs the sites' folders master/ and slave/, as `telerehab run "
-            "--out` or each site's --out wrote them"
-        )
+    out = _sites_folder(args.dir, "replay")
     report = replay_run(out, ideal=not args.no_ideal)
     for line in describe(report):
         print(line)
@@ -450,12 +456,7 @@ def _cmd_merge(args: argparse.Namespace) -> int:
     from telerehab.merge import merge_run
     from telerehab.reproduce import print_control, print_network
 
-    out = Path(args.dir)
-    if not (out / "master").is_dir() or not (out / "slave").is_dir():
-        raise ConfigError(
-            f"merge: {out} needs the sites' folders master/ and slave/ (and netem/ if a relay "
-            "ran), as each process wrote them with --out"
-        )
+    out = _sites_folder(args.dir, "merge", " (and netem/ if a relay ran)")
     metrics = merge_run(
         out, wall_s=None, run_info={"command": "merge"}, figures=not args.no_figures
     )

@@ -25,6 +25,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from common.config import Config, config_from_dict
+from common.errors import TelerehabError
 from master_site.core import MASTER_COLUMNS
 from slave_site.core import SLAVE_COLUMNS
 from telerehab.engine import replay_arrivals
@@ -65,8 +66,8 @@ class ReplayReport:
     cut: dict[str, str | None]
     # Ĥ [kg] (x, y) at the slave's last tick compared: "run", "replayed", "ideal link"
     H_hat: dict[str, list[float]] = field(default_factory=dict)
-    # the slave's ticks whose master sample was not the one sent the tick before (late,
-    # held again, or skipped ahead), from its first sample on
+    # the slave's ticks, from its first sample on, at which its master sample did not
+    # advance by one (none arrived: the last one held again; or it skipped ahead)
     slave_irregular_ticks: int = 0
 
     @property
@@ -96,7 +97,7 @@ class _Compare:
                 break
             missing = [c for c in self.columns if c not in batch.schema.names]
             if missing:
-                raise ValueError(
+                raise TelerehabError(
                     f"replay: the {self.role} trace lacks columns {missing} (written by "
                     "another version of telerehab?)"
                 )
@@ -189,12 +190,10 @@ def _H(row: np.ndarray | None) -> list[float]:
 
 
 def _irregular(master_seq: np.ndarray) -> int:
-    k = np.arange(len(master_seq))
     got = np.flatnonzero(master_seq >= 0)
     if not len(got):
         return 0
-    tail = slice(int(got[0]), None)
-    return int(np.sum(master_seq[tail] != k[tail] - 1))
+    return int(np.sum(np.diff(master_seq[got[0] :]) != 1))
 
 
 def replay_run(run_dir: Path, *, ideal: bool = True) -> ReplayReport:
@@ -206,7 +205,7 @@ def replay_run(run_dir: Path, *, ideal: bool = True) -> ReplayReport:
     for role in ROLES:
         try:
             held[role] = _held(_stem(run_dir, role), role)
-        except (FileNotFoundError, OSError) as exc:
+        except OSError as exc:
             raise FileNotFoundError(f"replay: no {role} trace in {run_dir / role} ({exc})") from exc
     compare = {role: _Compare(role, _batches(_stem(run_dir, role))) for role in ROLES}
     trajectory = load_trajectory(cfg)
@@ -274,7 +273,7 @@ def describe(report: ReplayReport) -> list[str]:
             + "; ".join(f"{names[k]} {v[0]:.4f}, {v[1]:.4f}" for k, v in report.H_hat.items() if v)
         )
     lines.append(
-        f"  the slave's master sample was not the previous tick's in "
-        f"{report.slave_irregular_ticks} ticks (late, held again or skipped ahead)"
+        f"  the slave's master sample did not advance by one in "
+        f"{report.slave_irregular_ticks} ticks (none new: the last held again; or it skipped)"
     )
     return lines
