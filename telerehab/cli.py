@@ -11,7 +11,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from common.errors import ConfigError, TelerehabError, TransportError
+from common.errors import ConfigError, Interrupted, TelerehabError, TransportError
 from telerehab_runtime.options import (
     DEFAULT_RT_PRIORITY,
     ENV_KEY,
@@ -448,7 +448,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     report = replay_run(out, ideal=not args.no_ideal)
     for line in describe(report):
         print(line)
-    return 0 if report.identical else 1
+    return report.exit_status
 
 
 def _cmd_merge(args: argparse.Namespace) -> int:
@@ -789,11 +789,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="replay a run's arrivals through the pure cores and compare the traces",
         description="Feed the master and slave cores, in process, the peer samples each "
         "site's trace says it held at each tick (the slave's master_seq, the master's "
-        "fb_seq), and compare every column of both traces with the run's, bit for bit. A "
-        "live run is the model fed its arrivals: what the link and the machine changed is "
-        "only when each sample came. Prints the first difference if any, and Ĥ of the run, "
-        "of the replay and over an ideal link. Exit status 0: identical; 1: they differ "
-        "(or a site's replay could not go on: a peer restarted).",
+        "fb_seq), and compare every column of both traces with the run's, bit for bit: "
+        "whether each site computed exactly what its pure core computes from the samples it "
+        "held. Prints the first difference if any, and Ĥ of the run, "
+        "of the replay and over an ideal link (each sample applied at the tick it was sent: "
+        "no delay, no loss). Exit status 0: identical; 1: a trace differs; 2: not a "
+        "readable run folder; 3: no difference, but a site's replay stopped early (a killed "
+        "peer's trace ends first, or a peer restarted).",
         epilog="Example: telerehab replay out/run",
     )
     p.add_argument("dir", metavar="DIR", help="a run folder: master/ and slave/ inside")
@@ -848,6 +850,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     try:
         return args.func(args)
+    except Interrupted as exc:
+        print(f"telerehab: {exc}", file=sys.stderr)
+        return 130
     except TelerehabError as exc:
         print(f"telerehab: error: {exc}", file=sys.stderr)
         return 2

@@ -219,7 +219,7 @@ def replay_arrivals(
             seq = int(gets[role][k])
             made = base[other] + len(sent[other])  # the peer's records made so far
             if seq != held[role] and seq >= made:
-                if runnable(other):
+                if runnable(other) and seq < len(gets[other]):
                     continue  # the peer has not sent it yet: run the peer first
                 where = "trace" if cut[other] is None else "replay, which stopped"
                 cut[role] = f"at tick {k} it held {other} sample {seq}, past the {other}'s {where}"

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import IO, Any, Literal
 
 from common.config import Config, config_to_toml
-from common.errors import TelerehabError, TransportError
+from common.errors import Interrupted, TelerehabError, TransportError
 from common.protocol import Keys
 from telerehab.viz.spec import be_nice, rerun_spec_for
 from telerehab_runtime.auth import RELAY_ENV_VAR, derive_relay_key, load_key, relay_key_text
@@ -541,6 +541,10 @@ def launch_run(
     try:
         metrics = merge_run(opts.out_dir, wall_s=wall_s, run_info=info, figures=opts.figures)
     except FileNotFoundError:
+        if interrupted:  # Ctrl-C during the start-up: the sites had not written a trace yet
+            raise Interrupted(
+                f"interrupted before the sites began: no results (logs in {opts.out_dir})"
+            ) from None
         if not failed:
             raise
         metrics = {}

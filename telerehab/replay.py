@@ -25,7 +25,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from common.config import Config, config_from_dict
-from common.errors import TelerehabError
+from common.errors import ConfigError, TelerehabError
 from master_site.core import MASTER_COLUMNS
 from slave_site.core import SLAVE_COLUMNS
 from telerehab.engine import replay_arrivals
@@ -66,14 +66,27 @@ class ReplayReport:
     cut: dict[str, str | None]
     # Ĥ [kg] (x, y) at the slave's last tick compared: "run", "replayed", "ideal link"
     H_hat: dict[str, list[float]] = field(default_factory=dict)
-    # the slave's ticks, from its first sample on, at which its master sample did not
-    # advance by one (none arrived: the last one held again; or it skipped ahead)
+    # the slave's ticks, from its first sample to the master's last tick, at which its
+    # master sample did not advance by one (none arrived: the last one held again; or it
+    # skipped ahead), and how many ticks that span has
     slave_irregular_ticks: int = 0
+    slave_ticks_with_master: int = 0
+    # what may make a replay differ other than the code: the two sites' configs differ, no
+    # slave report (a stop request cannot be replayed)
+    warnings: list[str] = field(default_factory=list)
 
     @property
     def identical(self) -> bool:
         """Every tick compared is equal, and every recorded tick was compared."""
         return all(d is None for d in self.differences.values()) and self.compared == self.recorded
+
+    @property
+    def exit_status(self) -> int:
+        """0: identical; 1: a trace differs; 3: no difference, but a site's replay stopped
+        early (a killed peer's trace ends first, or a peer restarted)."""
+        if any(d is not None for d in self.differences.values()):
+            return 1
+        return 0 if self.compared == self.recorded else 3
 
 
 class _Compare:
@@ -137,9 +150,12 @@ def _site_report(run_dir: Path, role: str) -> dict[str, Any] | None:
 
 
 def _run_config(run_dir: Path, reports: dict[str, dict[str, Any] | None]) -> Config:
-    for report in reports.values():
+    for role, report in reports.items():
         if report is not None and "config" in report:
-            return config_from_dict(report["config"], read_file=read_text)
+            try:
+                return config_from_dict(report["config"], read_file=read_text)
+            except ConfigError as exc:
+                raise ConfigError(f"replay: the config in {role}/{role}.json: {exc}") from exc
     raise FileNotFoundError(
         f"replay: {run_dir} has no site report (master/master.json or slave/slave.json); "
         "give it the folder `telerehab run --out` or the sites' --out wrote into"
@@ -155,30 +171,49 @@ def _stop_tick(report: dict[str, Any] | None, dt_s: float) -> int | None:
     return None
 
 
-def _stem(run_dir: Path, role: str) -> Path:
-    return run_dir / role / role
+def _trace_file(run_dir: Path, role: str) -> Path:
+    """The site's trace: its Parquet file, or the stream a killed site left."""
+    stem = run_dir / role / role
+    for path in (stem.with_suffix(".parquet"), stem.with_suffix(".arrows")):
+        if path.exists():
+            return path
+    raise TelerehabError(
+        f"replay: no {role} trace in {run_dir / role}: {role}.parquet (or {role}.arrows, "
+        "what a killed site leaves)"
+    )
 
 
-def _batches(stem: Path) -> Iterator[pa.RecordBatch]:
-    """A site's recorded trace a chunk at a time: the Parquet file, or what a killed site's
-    stream holds."""
-    parquet = stem.with_suffix(".parquet")
-    if parquet.exists():
-        # without pre-buffering: with it, reading a 10-minute trace held ~290 MB at the end,
-        # without it ~130 MB whatever the length
-        source = pq.ParquetFile(parquet, pre_buffer=False, buffer_size=1 << 20)
-        yield from source.iter_batches(batch_size=READ_ROWS)
-    else:
-        yield from read_trace(stem).to_batches(max_chunksize=READ_ROWS)
+def _unreadable(path: Path, exc: Exception) -> TelerehabError:
+    return TelerehabError(f"replay: cannot read {path}: {exc}")
 
 
-def _held(stem: Path, role: str) -> np.ndarray:
+def _batches(path: Path) -> Iterator[pa.RecordBatch]:
+    """A site's recorded trace a chunk at a time."""
+    try:
+        if path.suffix == ".parquet":
+            # without pre-buffering: with it, reading a 10-minute trace held ~290 MB at the
+            # end, without it ~130 MB whatever the length
+            source = pq.ParquetFile(path, pre_buffer=False, buffer_size=1 << 20)
+            yield from source.iter_batches(batch_size=READ_ROWS)
+        else:
+            yield from read_trace(path.with_suffix("")).to_batches(max_chunksize=READ_ROWS)
+    except (pa.ArrowException, OSError) as exc:
+        raise _unreadable(path, exc) from exc
+
+
+def _held(path: Path, role: str) -> np.ndarray:
     """The seq of the peer sample the site held at each tick (-1: none yet)."""
-    parquet = stem.with_suffix(".parquet")
-    if parquet.exists():
-        column = pq.read_table(parquet, columns=[HELD[role]]).column(0)
-    else:
-        column = read_trace(stem).column(HELD[role])
+    try:
+        if path.suffix == ".parquet":
+            column = pq.read_table(path, columns=[HELD[role]]).column(0)
+        else:
+            column = read_trace(path.with_suffix("")).column(HELD[role])
+    except KeyError as exc:
+        raise TelerehabError(
+            f"replay: {path} has no column {HELD[role]} (written by another version?)"
+        ) from exc
+    except (pa.ArrowException, OSError) as exc:
+        raise _unreadable(path, exc) from exc
     return np.asarray(column.to_numpy(), dtype=np.int64)
 
 
@@ -189,11 +224,16 @@ def _H(row: np.ndarray | None) -> list[float]:
     return [float(row[cols.index("Hhat_x_kg")]), float(row[cols.index("Hhat_y_kg")])]
 
 
-def _irregular(master_seq: np.ndarray) -> int:
-    got = np.flatnonzero(master_seq >= 0)
+def _irregular(master_seq: np.ndarray, master_ticks: int) -> tuple[int, int]:
+    """Of the slave's ticks from its first master sample to the master's last tick, how many
+    held a sample that did not advance by one, and how many there were (after the master
+    stopped, a slave winding down holds its last sample: not the link's doing)."""
+    seq = master_seq[:master_ticks]
+    got = np.flatnonzero(seq >= 0)
     if not len(got):
-        return 0
-    return int(np.sum(np.diff(master_seq[got[0] :]) != 1))
+        return 0, 0
+    span = seq[got[0] :]
+    return int(np.sum(np.diff(span) != 1)), max(len(span) - 1, 0)
 
 
 def replay_run(run_dir: Path, *, ideal: bool = True) -> ReplayReport:
@@ -201,13 +241,20 @@ def replay_run(run_dir: Path, *, ideal: bool = True) -> ReplayReport:
     `ideal`, also replay its config over an ideal link, for Ĥ beside the run's."""
     reports = {role: _site_report(run_dir, role) for role in ROLES}
     cfg = _run_config(run_dir, reports)
-    held = {}
-    for role in ROLES:
-        try:
-            held[role] = _held(_stem(run_dir, role), role)
-        except OSError as exc:
-            raise FileNotFoundError(f"replay: no {role} trace in {run_dir / role} ({exc})") from exc
-    compare = {role: _Compare(role, _batches(_stem(run_dir, role))) for role in ROLES}
+    warnings = []
+    configs = [r.get("config") for r in reports.values() if r is not None]
+    if len(configs) == 2 and configs[0] != configs[1]:
+        warnings.append(
+            "the two site reports hold different configs: both cores replay the master's, so "
+            "a difference may be that"
+        )
+    if reports["slave"] is None:
+        warnings.append(
+            "no slave/slave.json: a stop request (Ctrl-C) the slave saw cannot be replayed"
+        )
+    files = {role: _trace_file(run_dir, role) for role in ROLES}
+    held = {role: _held(files[role], role) for role in ROLES}
+    compare = {role: _Compare(role, _batches(files[role])) for role in ROLES}
     trajectory = load_trajectory(cfg)
     stop = _stop_tick(reports["slave"], cfg.run.dt_s)
     result = replay_arrivals(
@@ -225,7 +272,10 @@ def replay_run(run_dir: Path, *, ideal: bool = True) -> ReplayReport:
         compared={role: compare[role].ticks for role in ROLES},
         differences={role: compare[role].first for role in ROLES},
         cut=result.cut,
-        slave_irregular_ticks=_irregular(held["slave"]),
+        warnings=warnings,
+    )
+    report.slave_irregular_ticks, report.slave_ticks_with_master = _irregular(
+        held["slave"], len(held["master"])
     )
     report.H_hat["run"] = _H(compare["slave"].last_recorded)
     report.H_hat["replayed"] = _H(compare["slave"].last_replayed)
@@ -254,18 +304,23 @@ def replay_run(run_dir: Path, *, ideal: bool = True) -> ReplayReport:
 def describe(report: ReplayReport) -> list[str]:
     """The report as lines for the terminal."""
     lines = [f"replay of {report.run_dir}: each site fed the peer samples its trace says it held"]
+    lines += [f"  warning: {w}" for w in report.warnings]
     for role in ROLES:
         n, total = report.compared[role], report.recorded[role]
         diff, cut = report.differences[role], report.cut[role]
+        stopped = f"; its replay stopped at tick {n}: {cut}" if cut else ""
         if diff is not None:
             lines.append(
                 f"  {role}: DIFFERS at tick {diff.tick} (t = {diff.tick * report.dt_s:.3f} s), "
                 f"column {diff.column}: recorded {diff.recorded!r}, replayed {diff.replayed!r}"
+                + stopped
             )
+        elif total == 0:
+            lines.append(f"  {role}: empty trace (0 ticks)")
         elif n == total:
             lines.append(f"  {role}: identical, bit for bit, over all {n} ticks")
         else:
-            lines.append(f"  {role}: identical over {n} of {total} ticks; then {cut}")
+            lines.append(f"  {role}: identical over {n} of {total} ticks{stopped}")
     if report.H_hat.get("run"):
         names = {"run": "the run", "replayed": "replayed", "ideal link": "over an ideal link"}
         lines.append(
@@ -273,7 +328,8 @@ def describe(report: ReplayReport) -> list[str]:
             + "; ".join(f"{names[k]} {v[0]:.4f}, {v[1]:.4f}" for k, v in report.H_hat.items() if v)
         )
     lines.append(
-        f"  the slave's master sample did not advance by one in "
-        f"{report.slave_irregular_ticks} ticks (none new: the last held again; or it skipped)"
+        f"  the slave's master sample did not advance by one in {report.slave_irregular_ticks} "
+        f"of {report.slave_ticks_with_master} ticks (none new: the last held again; or it "
+        "skipped ahead)"
     )
     return lines

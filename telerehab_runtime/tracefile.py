@@ -8,6 +8,7 @@ session of any length takes the memory of one batch.
 
 from __future__ import annotations
 
+import errno
 import logging
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
@@ -112,6 +113,10 @@ def read_columns(stem: Path) -> pa.Table:
     if parquet.exists():
         return pq.read_table(parquet)
     stream = stem.with_suffix(".arrows")
+    if not stream.exists():
+        raise FileNotFoundError(
+            errno.ENOENT, f"no {parquet.name} (nor {stream.name}, a killed process's)", str(parquet)
+        )
     batches: list[pa.RecordBatch] = []
     schema = None
     try:

@@ -102,3 +102,33 @@ def test_sigterm_ends_the_run_cleanly_with_every_output_readable(tmp_path: Path)
         report = json.loads((out / role / f"{role}.json").read_text())
         assert report["telemetry"]["synced"], report["telemetry"]  # the bridge holds it all
         assert c[f"{role}/position/{'joint1' if role == 'master' else 'x'}"] == report["ticks"]
+
+
+def test_ctrl_c_during_the_start_up_ends_with_one_line(tmp_path: Path) -> None:
+    """Ctrl-C before the sites tick (ready, waiting for tick 0): exit 130 and one line, no
+    traceback (it was a KeyError, exit 1: no traces to merge)."""
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "telerehab.cli", "run", "--duration", "30", "--quiet",
+         "--no-figures", "--rerun", "off", "--out", str(out)],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    try:
+        assert proc.stdout is not None
+        # printed once the three programs are ready, ~100 ms before the master's tick 0
+        for line in proc.stdout:
+            if line.startswith("session "):
+                break
+        proc.send_signal(signal.SIGINT)
+        output, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, output
+    assert "Traceback" not in output, output
+    # the sites had not ticked yet, as a rule; where the signal comes after tick 0 (a slow
+    # host), the run ends as any interrupted run does
+    assert (
+        "interrupted before the sites began: no results" in output
+        or "interrupted: the processes were stopped cleanly" in output
+    ), output

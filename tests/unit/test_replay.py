@@ -161,3 +161,49 @@ def test_a_folder_without_the_sites_is_one_clear_line(
     assert cli_main(["replay", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert "needs the sites' folders master/ and slave/" in err
+
+
+def test_a_replay_that_stops_early_says_where_and_exits_3(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A killed master's trace ends before the samples the slave held: no difference, but
+    not the whole run (exit 3, not 0 and not 1)."""
+    out = write_run(tmp_path, CASES["ideal"])
+    path = out / "master" / "master.parquet"
+    pq.write_table(pq.read_table(path).slice(0, 1200), path)
+    report = replay_run(out, ideal=False)
+    assert report.differences == {"master": None, "slave": None}
+    assert report.compared == {"master": 1200, "slave": 1200}
+    assert report.exit_status == 3
+    assert cli_main(["replay", str(out), "--no-ideal"]) == 3
+    printed = capsys.readouterr().out
+    assert (
+        "slave: identical over 1200 of 2000 ticks; its replay stopped at tick 1200: at tick "
+        "1200 it held master sample 1200, past the master's trace"
+    ) in printed
+
+
+def test_a_trace_that_cannot_be_read_is_one_clear_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = write_run(tmp_path, CASES["ideal"])
+    path = out / "slave" / "slave.parquet"
+    path.write_bytes(b"not parquet at all")
+    assert cli_main(["replay", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert f"replay: cannot read {path}" in err and "Traceback" not in err
+    path.unlink()
+    assert cli_main(["replay", str(out)]) == 2
+    assert "replay: no slave trace in" in capsys.readouterr().err
+
+
+def test_configs_that_differ_between_the_sites_are_said(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = write_run(tmp_path, CASES["ideal"])
+    report_path = out / "slave" / "slave.json"
+    report = json.loads(report_path.read_text())
+    report["config"]["slave"]["gamma_H"] = 4.0
+    report_path.write_text(json.dumps(report))
+    assert cli_main(["replay", str(out), "--no-ideal"]) == 0  # the master's config is the run's
+    assert "warning: the two site reports hold different configs" in capsys.readouterr().out
