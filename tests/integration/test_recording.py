@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pyarrow.parquet as pq
@@ -55,28 +56,41 @@ def test_a_lockstep_run_leaves_one_complete_recording(tmp_path: Path) -> None:
     assert metrics["run"]["recording"] == str(rrd)
 
 
-def test_sigterm_ends_the_run_cleanly_with_every_output_readable(tmp_path: Path) -> None:
-    out = tmp_path / "run"
+def interrupted_run(
+    out: Path, args: list[str], ready: Callable[[subprocess.Popen[str]], None], signum: int
+) -> tuple[int, str]:
+    """`telerehab run --duration 30 --quiet --no-figures ARGS --out OUT`, sent `signum` once
+    `ready(proc)` returns; its exit code and output."""
     proc = subprocess.Popen(
-        [sys.executable, "-m", "telerehab.cli", "run", "--clock", "realtime", "--duration", "30",
-         "--quiet", "--no-figures", "--out", str(out)],
+        [sys.executable, "-m", "telerehab.cli", "run", "--duration", "30", "--quiet",
+         "--no-figures", *args, "--out", str(out)],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )  # fmt: skip
     try:
-        # running: the slave's trace stream has rows on disk
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            stream = out / "slave" / "slave.arrows"
-            if stream.exists() and stream.stat().st_size > 100_000:
-                break
-            assert proc.poll() is None, proc.stdout.read() if proc.stdout else ""
-            time.sleep(0.05)
-        proc.send_signal(signal.SIGTERM)
+        ready(proc)
+        proc.send_signal(signum)
         output, _ = proc.communicate(timeout=90)
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert proc.returncode == 130, output
+    return proc.returncode, output
+
+
+def test_sigterm_ends_the_run_cleanly_with_every_output_readable(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+
+    def running(proc: subprocess.Popen[str]) -> None:
+        # the slave's trace stream has rows on disk
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            stream = out / "slave" / "slave.arrows"
+            if stream.exists() and stream.stat().st_size > 100_000:
+                return
+            assert proc.poll() is None, proc.stdout.read() if proc.stdout else ""
+            time.sleep(0.05)
+
+    returncode, output = interrupted_run(out, ["--clock", "realtime"], running, signal.SIGTERM)
+    assert returncode == 130, output
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["run"]["interrupted"]
     assert pq.read_table(out / "traces.parquet").num_rows > 500
@@ -107,24 +121,16 @@ def test_sigterm_ends_the_run_cleanly_with_every_output_readable(tmp_path: Path)
 def test_ctrl_c_during_the_start_up_ends_with_one_line(tmp_path: Path) -> None:
     """Ctrl-C before the sites tick (ready, waiting for tick 0): exit 130 and one line, no
     traceback (it was a KeyError, exit 1: no traces to merge)."""
-    out = tmp_path / "run"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "telerehab.cli", "run", "--duration", "30", "--quiet",
-         "--no-figures", "--rerun", "off", "--out", str(out)],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-    )  # fmt: skip
-    try:
+
+    def ready(proc: subprocess.Popen[str]) -> None:
         assert proc.stdout is not None
         # printed once the three programs are ready, ~100 ms before the master's tick 0
         for line in proc.stdout:
             if line.startswith("session "):
-                break
-        proc.send_signal(signal.SIGINT)
-        output, _ = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == 130, output
+                return
+
+    returncode, output = interrupted_run(tmp_path / "run", ["--rerun", "off"], ready, signal.SIGINT)
+    assert returncode == 130, output
     assert "Traceback" not in output, output
     # the sites had not ticked yet, as a rule; where the signal comes after tick 0 (a slow
     # host), the run ends as any interrupted run does
