@@ -43,7 +43,14 @@ class Pacer:
         self._sleep = sleep
 
     def wait(self, k: int) -> int:
-        """Block until tick k is due; return the clock reading at wake-up."""
+        """Block until tick k is due; return the clock reading at wake-up.
+
+        A late tick k > 0 runs at once, and the next ones back to back until the loop is on
+        time again. A tick 0 a period or more late instead starts the grid where it woke: a
+        site that caught up from its very first tick would run those ticks on the one peer
+        sample that had arrived meanwhile, and at the paper's violent start (the master at
+        120-200 m/s²) a slave that did so 2.4 ms late held on the force check at 16 ms
+        (seen in CI, 2026-12-24; README "Not done yet")."""
         deadline = self.start_ns + k * self.period_ns
         clock = self._clock
         now = clock()
@@ -53,6 +60,8 @@ class Pacer:
         now = clock()
         while now < deadline:
             now = clock()
+        if k == 0 and now - deadline >= self.period_ns:
+            self.start_ns = now
         return now
 
 

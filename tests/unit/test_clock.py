@@ -51,6 +51,21 @@ def test_pacer_does_not_sleep_when_late() -> None:
     assert clock.sleeps == []  # a late tick runs at once (catching up)
 
 
+def test_a_late_tick_0_starts_the_grid_where_it_woke() -> None:
+    """A tick 0 2.4 ms late does not catch up: tick 1 comes a period after it woke."""
+    clock = FakeClock(now_ns=12_400_000)
+    pacer = Pacer(MS, 10 * MS, spin_ns=0, clock=clock, sleep=clock.sleep)
+    woke = pacer.wait(0)
+    assert pacer.start_ns == woke
+    assert pacer.wait(1) >= woke + MS and clock.sleeps  # slept to its deadline
+    # less than a period late: the grid stays (tick 1 on its own deadline)
+    clock = FakeClock(now_ns=10_600_000)
+    pacer = Pacer(MS, 10 * MS, spin_ns=0, clock=clock, sleep=clock.sleep)
+    pacer.wait(0)
+    assert pacer.start_ns == 10 * MS
+    assert 11 * MS <= pacer.wait(1) <= 11 * MS + clock.tick
+
+
 def ticks(starts: list[int], works: list[int], period: int = MS) -> TickTiming:
     timing = TickTiming(Pacer(period, 0))
     for s, w in zip(starts, works, strict=True):
