@@ -192,7 +192,8 @@ def coupling_metrics(m: Columns, s: Columns, dt: float, mode: str) -> dict[str, 
 
 
 def safety_metrics(s: Columns) -> dict[str, Any]:
-    """Ticks spent in each safety state and the number of state changes (from the trace)."""
+    """Ticks spent in each safety state, the number of state changes within the run, and
+    the state of its last tick (from the trace)."""
     from common.protocol import SAFETY_STATES
 
     state = s["safety"].astype(int) if s["safety"].size else np.zeros(0, dtype=int)
@@ -204,7 +205,9 @@ def safety_metrics(s: Columns) -> dict[str, Any]:
         "ticks": ticks,
         "transitions": int(changes.size),
         "first_hold_s": float(s["t_s"][first_hold[0]]) if first_hold.size else None,
-        "final_state": SAFETY_STATES[state[-1]] if state.size else None,
+        # the state of the run's last tick (after it the supervisor goes STOPPED, always: that
+        # "end of run" event is in the site's events, not in the trace)
+        "last_tick_state": SAFETY_STATES[state[-1]] if state.size else None,
     }
 
 
@@ -355,6 +358,10 @@ def spec_checks(metrics: dict[str, Any]) -> list[tuple[str, str, bool | None]]:
     if ablation is not None:
         ratio = ablation["tail_rms_ratio"]
         rows.append(
-            ("RBF off: steady error >= 5x larger", fmt(ratio, ".1f") + " x", min(ratio) >= 5)
+            (
+                "RBF off: steady error an order of magnitude larger (>= 5x)",
+                fmt(ratio, ".1f") + " x",
+                min(ratio) >= 5,
+            )
         )
     return rows

@@ -220,6 +220,9 @@ class Hello(NamedTuple):
     done: bool  # this process has every hello it needs
     auth: bool  # whether this process signs its messages
     key_ids: dict[str, str]  # "session_key"/"relay_key" -> key id (never the keys)
+    # a site's run: (n_ticks, dt_ns), checked against the other site's before tick 0; the
+    # relay sends none (absent on the wire)
+    run: tuple[int, int] | None = None
 
 
 NONCE_BYTES = 16
@@ -425,6 +428,16 @@ def _key_ids(value: Any) -> dict[str, str]:
     return value
 
 
+_run_ticks, _run_dt = _integer("run.n_ticks", 0), _integer("run.dt_ns", 1)
+
+
+def _run_shape(value: Any) -> tuple[int, int]:
+    """[n_ticks, dt_ns] of a site's run."""
+    if type(value) is not tuple or len(value) != 2:
+        raise ProtocolError("wrong_type", "run must be [n_ticks, dt_ns]")
+    return _run_ticks(value[0]), _run_dt(value[1])
+
+
 # magnitude limits: far beyond anything physical, tight enough to stop garbage
 _VALIDATORS: dict[str, Callable[[Any], Any]] = {
     "seq": _integer("seq", 0),
@@ -456,6 +469,7 @@ _VALIDATORS: dict[str, Callable[[Any], Any]] = {
     "done": _flag,
     "auth": _flag,
     "key_ids": _key_ids,
+    "run": _run_shape,
     "columns": _names,
     "rows": _blob("rows"),
     "wall_ns": _blob("wall_ns"),
@@ -466,7 +480,17 @@ _VALIDATORS: dict[str, Callable[[Any], Any]] = {
 }
 # fields a record may leave out (None when absent; encode omits them when None)
 _OPTIONAL = frozenset(
-    {"wave", "wave_energy_J", "tdpa_energy_J", "states", "wall_ns", "events", "settings", "final"}
+    {
+        "wave",
+        "wave_energy_J",
+        "tdpa_energy_J",
+        "states",
+        "wall_ns",
+        "events",
+        "settings",
+        "final",
+        "run",
+    }
 )
 
 _RECORDS: dict[str, type] = {

@@ -9,7 +9,7 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 from common.errors import ConfigError, Interrupted, TelerehabError, TransportError
 from telerehab_runtime.options import (
@@ -91,7 +91,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
 def _cmd_run(args: argparse.Namespace) -> int:
     from common.protocol import DIRECTIONS
-    from telerehab.launcher import LaunchOptions, launch_run
+    from telerehab.launcher import LaunchOptions, check_options, launch_run
 
     cfg = with_netem_args(resolve_config(args), args)
     opts = LaunchOptions(
@@ -113,6 +113,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         from telerehab.viz.spec import parse_rerun_spec
 
         parse_rerun_spec(args.rerun)
+    check_options(opts)  # a bad session, endpoint or key file too
     # what the relay will do, as parsed: 'delay 50' would have been refused above
     if args.direct:
         print("network: direct, no relay", flush=True)
@@ -430,10 +431,23 @@ def _cmd_router(args: argparse.Namespace) -> int:
     return 0
 
 
+def _transport_of(out: Path) -> str | None:
+    """The transport a run folder's metrics.json names (None: no readable one)."""
+    try:
+        return json.loads((out / "metrics.json").read_text(encoding="utf-8"))["run"]["transport"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
 def _sites_folder(path: str, command: str, also: str = "") -> Path:
     """A run folder with the sites' subfolders, or the ConfigError that says what it lacks."""
     out = Path(path)
     if not (out / "master").is_dir() or not (out / "slave").is_dir():
+        if _transport_of(out) == "inproc":
+            raise ConfigError(
+                f"{command}: {out} is an in-process run (--transport inproc), with no sites' "
+                "folders: it is the pure model's run already, its results written"
+            )
         raise ConfigError(
             f"{command}: {out} needs the sites' folders master/ and slave/{also}, as each "
             "process wrote them with --out (`telerehab run --out` writes all of them)"
@@ -840,10 +854,34 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _refuse_unknown(
+    parser: argparse.ArgumentParser, args: argparse.Namespace, extra: list[str]
+) -> NoReturn:
+    """Exit 2 with the usage of the (sub)command given and, for a mistyped option, the
+    nearest one it has (argparse alone says it with the top-level usage, and no hint)."""
+    import difflib
+
+    chosen = parser
+    while True:
+        subs = [a for a in chosen._actions if isinstance(a, argparse._SubParsersAction)]
+        name = getattr(args, subs[0].dest, None) if subs else None
+        if name is None:
+            break
+        chosen = subs[0].choices[name]
+    message = "unrecognized arguments: " + " ".join(extra)
+    options = [o for a in chosen._actions for o in a.option_strings if o.startswith("--")]
+    near = difflib.get_close_matches(extra[0].split("=", 1)[0], options, n=1)
+    if extra[0].startswith("-") and near:
+        message += f" (did you mean {near[0]}?)"
+    chosen.error(message)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     one_blas_thread()  # before numpy is imported: this process, and the programs it starts
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
+    if extra:  # said by the command's own parser: its usage, and the option meant
+        _refuse_unknown(parser, args, extra)
     logging.basicConfig(
         level=logging.WARNING - 10 * min(args.verbose, 2),
         format="%(asctime)s %(name)s %(levelname)s %(message)s",

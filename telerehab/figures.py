@@ -740,6 +740,8 @@ def make_figures(
     drawing = _Drawing.of(table, H_true, title_suffix, out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     names = [name for name, _ in _BUILDERS] + ([JOINT_FIGURE] if drawing.joint is not None else [])
+    if drawing.joint is None:  # not an earlier joint-space run's figure beside these
+        (out_dir / JOINT_FIGURE).unlink(missing_ok=True)
     n = _processes(processes, len(names))
     # figure i is drawn by process i mod n: this one draws share 0 while the others start
     shares = [names[i::n] for i in range(n)]

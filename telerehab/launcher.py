@@ -55,6 +55,19 @@ def free_port() -> int:
 RERUN_LOG_FILTER = "warn,re_log_encoding::rrd::file_sink=error"
 
 
+def clear_outputs(out: Path) -> None:
+    """Remove what an earlier run left in `out`, and only the files and folders a run writes:
+    a run into a used folder (`run`, `reproduce`, distributed or in process) never leaves
+    another run's files beside its own."""
+    for role in (*MODULES, VIZ):
+        shutil.rmtree(out / role, ignore_errors=True)
+        (out / f"{role}.log").unlink(missing_ok=True)
+        (out / f"run.{role}.rrd").unlink(missing_ok=True)
+    for name in ("metrics.json", "traces.parquet", "run.rrd", "run.rbl", "config.toml"):
+        (out / name).unlink(missing_ok=True)
+    shutil.rmtree(out / "figures", ignore_errors=True)
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class LaunchOptions:
     """What `telerehab run` starts and where its outputs go."""
@@ -112,16 +125,20 @@ def _pump(proc: Proc, stream: IO[str], log_file: IO[str]) -> None:
                 proc.ready.set()
 
 
+def check_options(opts: LaunchOptions) -> bytes | None:
+    """What the user typed fails here, in one line, before any process starts: the session
+    name, the endpoint, the key file (or $TELEREHAB_KEY). Returns the session key."""
+    Keys(opts.session)
+    if opts.listen is not None:
+        check_endpoint(opts.listen, "-l/--listen")
+    return load_key(opts.key_file)
+
+
 class Launch:
     """The three processes of one local run."""
 
     def __init__(self, cfg: Config, opts: LaunchOptions) -> None:
-        # what the user typed fails here, in one line, before any process starts: the session
-        # name, the endpoint, the key file (or $TELEREHAB_KEY)
-        Keys(opts.session)
-        if opts.listen is not None:
-            check_endpoint(opts.listen, "-l/--listen")
-        self.session_key = load_key(opts.key_file)
+        self.session_key = check_options(opts)
         self.keys = KeyRing.for_site(self.session_key)
         self.cfg = cfg
         self.opts = opts
@@ -178,23 +195,11 @@ class Launch:
                 env[RELAY_ENV_VAR] = relay_key_text(derive_relay_key(self.session_key))
         return env
 
-    def clear_outputs(self) -> None:
-        """Remove what an earlier run left in --out (only the files a run writes)."""
-        out = self.opts.out_dir
-        for role in ("master", "slave", "netem", VIZ):
-            shutil.rmtree(out / role, ignore_errors=True)
-            (out / f"{role}.log").unlink(missing_ok=True)
-            for part in out.glob(f"run.{role}.rrd"):
-                part.unlink(missing_ok=True)
-        for name in ("metrics.json", "traces.parquet", "run.rrd", "run.rbl", "config.toml"):
-            (out / name).unlink(missing_ok=True)
-        shutil.rmtree(out / "figures", ignore_errors=True)
-
     def start(self) -> None:
         """Start every process in one process group and wait for each readiness line."""
         o = self.opts
         make_out_dir(o.out_dir)
-        self.clear_outputs()
+        clear_outputs(o.out_dir)
         (o.out_dir / "config.toml").write_text(config_to_toml(self.cfg), encoding="utf-8")
         # all at once: the connecting processes keep trying (up to --peer-timeout) until the
         # listening one is up, so nobody waits for another's start-up (the sites hold their

@@ -101,6 +101,8 @@ def merge_run(
             role: (s["ticks"] if s else None) for role, s in {**sites, "netem": netem}.items()
         },
     }
+    # a run started by hand: whether the sites ran without the relay, from their reports
+    info.setdefault("direct", any(bool(s and s.get("direct")) for s in sites.values()))
     if netem is not None:
         info["netem_events"] = netem.get("events", [])
     # whether authentication was on, the key ids, and every control message each process

@@ -80,20 +80,20 @@ def print_control(metrics: dict[str, Any], console: Console) -> None:
     run_cfg = metrics["config"]["run"]
     half = run_cfg["duration_s"] / 2
     window = f"t >= T/2 = {half:g} s"
+    short = f"n/a (run shorter than T/2 = {half:g} s)"
     master_ticks = (metrics.get("timing", {}).get("sites", {}).get("master") or {}).get("ticks")
     if metrics.get("run", {}).get("interrupted") and master_ticks:
         end = master_ticks * run_cfg["dt_s"]
-        if end < run_cfg["duration_s"]:
+        if half < end < run_cfg["duration_s"]:
             window = f"{half:g} s <= t < {end:g} s (stopped)"
-    row(
-        f"master tracking RMS, {window} [rad]",
-        pair(m["tracking_rms_tail_rad"], ".2e", f"n/a (run shorter than T/2 = {half:g} s)"),
-    )
+        elif end <= half:
+            short = f"n/a (stopped at {end:.1f} s, before T/2 = {half:g} s)"
+    row(f"master tracking RMS, {window} [rad]", pair(m["tracking_rms_tail_rad"], ".2e", short))
     row("peak contact force [N]", f"{s['peak_contact_force_norm_N']:.1f}")
     row("Ĥ at the end [kg] (H = {})".format(pair(s["H_true"], "g")), pair(s["H_hat_final"], ".3f"))
     row(
         "safety: RUN / DEGRADED / HOLD [% of ticks]",
-        " / ".join(f"{100 * ticks[k] / total:.1f}" for k in ("RUN", "DEGRADED", "HOLD")),
+        " / ".join(f"{100 * ticks[k] / total:.2f}" for k in ("RUN", "DEGRADED", "HOLD")),
     )
     if c["mode"] != "off":
         energy = c["channel_energy_injected_J"]
@@ -107,10 +107,12 @@ def print_control(metrics: dict[str, Any], console: Console) -> None:
 
 def print_network(metrics: dict[str, Any], console: Console) -> None:
     """Per direction: sent, delivered, not received (and dropped), rejected, latency."""
+    direct = metrics.get("run", {}).get("direct")
+    lost = "lost on the direct link" if direct else "dropped by the relay's netem"
     table = Table(
         title="network",
-        caption="not received = sent - delivered: dropped by the relay's netem, in flight at "
-        "the end, or sent after the receiver stopped; stale: arrived behind a newer sample",
+        caption=f"not received = sent - delivered: {lost}, in flight at the end, or sent after "
+        "the receiver stopped; stale: arrived behind a newer sample",
     )
     for col in (
         "direction", "sent", "delivered", "not received", "dropped", "stale (late/reordered)",
@@ -180,7 +182,13 @@ def print_summary(metrics: dict[str, Any], out_dir: Path, console: Console | Non
         files.append("figures/")
     console.print(
         f"results in {out_dir}/: {', '.join(files)}"
-        + (f", run.rrd (open it with: rerun {recording})" if recording else "")
+        + (
+            f", {Path(recording).name} (open it with: rerun {recording}), "
+            f"{Path(recording).with_suffix('.rbl').name} (its layout, to open beside any "
+            "recording)"
+            if recording
+            else ""
+        )
     )
 
 
@@ -201,7 +209,12 @@ def reproduce(
     # the ablation compares with the RBF term off: meaningless when it is off already
     ablation = ablation and cfg.master.rbf_enabled
     if transport == "inproc":
+        from telerehab.launcher import clear_outputs
+        from telerehab_runtime.options import make_out_dir
+
         result = run_inproc(cfg)
+        make_out_dir(out_dir)  # (a clear message when it cannot be a folder)
+        clear_outputs(out_dir)
         metrics = result.metrics(info)
         master, slave = result.master.trace.table(), result.slave.trace.table()
         if ablation:

@@ -43,7 +43,14 @@ from typing import Any
 
 import msgpack
 
-from common.errors import AuthError, Interrupted, KeyMismatch, ProtocolError, TransportError
+from common.errors import (
+    AuthError,
+    ConfigError,
+    Interrupted,
+    KeyMismatch,
+    ProtocolError,
+    TransportError,
+)
 from common.protocol import DIRECTIONS, NONCE_BYTES, Hello, Keys, Start, decode, encode
 from telerehab_runtime.auth import (
     HopVerifier,
@@ -167,9 +174,11 @@ class Handshake:
         tally: Tally | None = None,
         grace_s: float = GRACE_S,
         clock: Callable[[], float] = time.monotonic,
+        run: tuple[int, int] | None = None,
     ) -> None:
         self.role = role
         self.parties = parties
+        self.run = run  # (n_ticks, dt_ns) of a site's run; None for the relay
         self.boot = boot
         self.ring = ring
         self.keys = Keys(session)
@@ -203,6 +212,8 @@ class Handshake:
         self._problem: dict[str, tuple[float, str]] = {}  # party -> (first bad, message)
         self._replied: dict[tuple[str, bytes], float] = {}
         self._begun: float | None = None
+        self._runs: dict[str, tuple[int, int]] = {}  # site -> its run, from its hello
+        self._refusal: str | None = None  # the sites' runs differ: refuse at once
 
     # -- what we send ----------------------------------------------------------------------
 
@@ -221,6 +232,7 @@ class Handshake:
                 self._done_locked(),
                 self.ring.on,
                 self.ring.ids(),
+                self.run,
             )
             payload = encode(hello)
             self._seq += 1
@@ -265,7 +277,11 @@ class Handshake:
             if hello.boot > self.peer_boot.get(role, -1):
                 self.peer_boot[role] = pinned = hello.boot
             self._seen[role] = hello.nonce
-            if hello.echo.get(self.role) == self.nonce:
+            if hello.run is not None:
+                self._runs[role] = hello.run
+                if self._refusal is None:
+                    self._refusal = self._runs_differ()
+            if hello.echo.get(self.role) == self.nonce and self._refusal is None:
                 self._complete.add(role)
             # answer at most every REPLY_EVERY_S per process instance (a newcomer at once)
             now = self._clock()
@@ -299,6 +315,35 @@ class Handshake:
     def missing(self) -> list[str]:
         with self._lock:
             return [p for p in self.parties if p not in self._complete]
+
+    def _runs_differ(self) -> str | None:
+        """One line when the two sites' runs differ (a site compares the other's with its
+        own, the relay the two it has seen), else None."""
+        runs = dict(self._runs)
+        if self.run is not None:
+            runs[self.role] = self.run
+        if len(set(runs.values())) < 2:
+            return None
+
+        def shape(run: tuple[int, int]) -> str:
+            return f"{run[0]} ticks of {run[1] / 1e6:g} ms"
+
+        me = "relay" if self.role == "netem" else self.role
+        if self.run is not None:
+            other = next(r for r in runs if r != self.role)
+            said = f"the {other} runs {shape(runs[other])}, this {me} {shape(self.run)}"
+        else:
+            said = f"the master runs {shape(runs['master'])}, the slave {shape(runs['slave'])}"
+        return (
+            f"{me}: {said}: give both sites the same run.duration_s and run.dt_s "
+            "(the same config file)"
+        )
+
+    @property
+    def refusal(self) -> str | None:
+        """Why this process must not start whatever the keys: the sites' runs differ."""
+        with self._lock:
+            return self._refusal
 
     def failure(self) -> str | None:
         """The message to refuse with, once a party sent only bad hellos for GRACE_S."""
@@ -379,8 +424,9 @@ class HelloLink:
             self._pub.put(payload, attachment=att)
 
     def run(self, timeout_s: float, stop: threading.Event | None = None) -> None:
-        """Until every party answered: KeyMismatch when one only sends bad hellos,
-        TransportError when none answers within timeout_s, Interrupted on stop."""
+        """Until every party answered: ConfigError when the sites' runs differ, KeyMismatch
+        when one only sends bad hellos, TransportError when none answers within timeout_s,
+        Interrupted on stop."""
         hs = self.handshake
         hs.begin()
         deadline = time.monotonic() + timeout_s
@@ -388,6 +434,9 @@ class HelloLink:
         while True:
             if stop is not None and stop.is_set():
                 raise Interrupted(f"{hs.role} handshake: stopped before the run began")
+            refusal = hs.refusal
+            if refusal is not None:
+                raise ConfigError(refusal)
             problem = hs.failure()
             if problem is not None:
                 raise KeyMismatch(problem)
@@ -417,6 +466,7 @@ class SiteAuth:
         *,
         direct: bool,
         boot: int,
+        run: tuple[int, int] | None = None,
     ) -> None:
         self.ring = ring = KeyRing.for_site(session_key)
         self.keys = keys
@@ -426,7 +476,7 @@ class SiteAuth:
         self.tally = Tally()
         parties = (peer,) if direct else (peer, "netem")
         self.handshake = Handshake(
-            role, keys.session, boot, ring, parties, via_relay=not direct, tally=self.tally
+            role, keys.session, boot, ring, parties, via_relay=not direct, tally=self.tally, run=run
         )
         self.hello = HelloLink(self.handshake)
         session = keys.session

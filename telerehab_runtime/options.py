@@ -87,17 +87,25 @@ def make_out_dir(path: Path) -> None:
         raise ConfigError(f"--out {path}: cannot make the folder: {exc.strerror}") from None
 
 
-def add_config_args(p: argparse.ArgumentParser) -> None:
-    """--config, --set, --duration, --seed."""
+def add_config_args(p: argparse.ArgumentParser, *, runs: bool = True) -> None:
+    """--config, --set, --duration, --seed (`runs=False`, for a viewer that runs nothing:
+    --duration and --seed still taken, so that a site's command line works, but not listed)."""
     p.add_argument("--config", metavar="FILE", help="TOML config file (defaults: the SPEC's)")
     add_set_arg(p)
     p.add_argument(
         "--duration",
         type=float,
         metavar="S",
-        help="duration of the run [s] (simulated time; realtime: wall time too)",
+        help="duration of the run [s] (simulated time; realtime: wall time too)"
+        if runs
+        else argparse.SUPPRESS,
     )
-    p.add_argument("--seed", type=int, metavar="N", help="seed of every random choice")
+    p.add_argument(
+        "--seed",
+        type=int,
+        metavar="N",
+        help="seed of every random choice" if runs else argparse.SUPPRESS,
+    )
 
 
 def add_session_args(p: argparse.ArgumentParser, connect_help: str) -> None:

@@ -237,7 +237,13 @@ class Site:
         self._in_key = self.keys.inbound(self.role, opts.direct)
         # keys, the start handshake and every control-plane check (control_auth.py)
         self._auth = SiteAuth(
-            opts.key, self.role, self.peer, self.keys, direct=opts.direct, boot=self.boot_ns
+            opts.key,
+            self.role,
+            self.peer,
+            self.keys,
+            direct=opts.direct,
+            boot=self.boot_ns,
+            run=(cfg.run.n_ticks, cfg.run.dt_ns),
         )
         self._signer = self._auth.state_signer()
         verify = self._auth.state_verify(self._in_key)
@@ -505,8 +511,9 @@ class Site:
         if (start.dt_ns, start.n_ticks) != (dt_ns, n_ticks):
             raise ConfigError(
                 f"{self.role}: the {self.peer} runs {start.n_ticks} ticks of "
-                f"{start.dt_ns / 1e6:g} ms, this {self.role} {n_ticks} of {dt_ns / 1e6:g} ms: "
-                "give both the same run.duration_s and run.dt_s (the same config file)"
+                f"{start.dt_ns / 1e6:g} ms, this {self.role} {n_ticks} ticks of "
+                f"{dt_ns / 1e6:g} ms: give both sites the same run.duration_s and run.dt_s "
+                "(the same config file)"
             )
         local = start.epoch_ns - offset
         now = time.monotonic_ns()

@@ -152,7 +152,7 @@ def build_parser(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     bridge, so that building the CLI imports neither numpy nor Zenoh."""
     from telerehab_runtime.options import add_config_args, add_session_args
 
-    add_config_args(p)
+    add_config_args(p, runs=False)  # the config's coupling and tick length matter here
     add_session_args(p, "a Zenoh endpoint of the session (the relay's, or the listening site's)")
     p.add_argument(
         "-l", "--listen", action="append", default=[], metavar="ENDPOINT", help=argparse.SUPPRESS

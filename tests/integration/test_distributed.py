@@ -269,8 +269,9 @@ def test_direct_lockstep_without_relay_is_bit_identical(procs: Processes, tmp_pa
     assert_same_as_inproc(tmp_path, ["run.duration_s=1.0"])
 
 
-def test_a_slave_refuses_a_start_of_another_length(procs: Processes, tmp_path: Path) -> None:
-    # two hosts with different config files: the master runs 1 s, the slave 2 s
+def test_both_sites_refuse_a_run_of_another_length(procs: Processes, tmp_path: Path) -> None:
+    # two hosts with different config files: the master runs 1 s, the slave 2 s; neither
+    # ticks (the master used to run alone and end "completed", exit 0)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     args = ["--direct", "--rt-priority", "0"]
     slave = procs.start("slave", "slave_site", "-l", endpoint, *args, "--duration", "2",
@@ -279,10 +280,12 @@ def test_a_slave_refuses_a_start_of_another_length(procs: Processes, tmp_path: P
     master = procs.start("master", "master_site", "-e", endpoint, *args, "--duration", "1",
                          *common_args("len", tmp_path, "master", "realtime"))  # fmt: skip
     assert slave.wait(60) == 2, slave.output
-    assert "the master runs 1000 ticks of 1 ms, this slave 2000 of 1 ms" in slave.output
-    assert "the same config file" in slave.output
-    assert not (tmp_path / "slave" / "slave.parquet").exists()  # it never ticked
-    master.wait(60)
+    assert master.wait(60) == 2, master.output
+    assert "the master runs 1000 ticks of 1 ms, this slave 2000 ticks of 1 ms" in slave.output
+    assert "the slave runs 2000 ticks of 1 ms, this master 1000 ticks of 1 ms" in master.output
+    for p, role in ((master, "master"), (slave, "slave")):
+        assert "the same config file" in p.output
+        assert not (tmp_path / role / f"{role}.parquet").exists()  # it never ticked
 
 
 @pytest.mark.parametrize(

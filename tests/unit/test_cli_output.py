@@ -130,6 +130,13 @@ def test_an_interrupted_run_names_the_window_of_its_tracking_rms(
     metrics.setdefault("timing", {}).setdefault("sites", {})["master"] = {"ticks": 300}
     print_control(metrics, make_console())
     assert "0.2 s <= t < 0.3 s (stopped)" in capsys.readouterr().out
+    # stopped before T/2: the window stays T/2's, and the n/a says why
+    metrics["timing"]["sites"]["master"] = {"ticks": 150}
+    metrics["master"]["tracking_rms_tail_rad"] = None
+    print_control(metrics, make_console())
+    out = capsys.readouterr().out
+    assert "t >= T/2 = 0.2 s" in out and "<= t <" not in out
+    assert "n/a (stopped at 0.1 s, before T/2 = 0.2 s)" in out
 
 
 def test_a_bad_rerun_spec_is_refused_before_anything_is_printed(
@@ -138,6 +145,14 @@ def test_a_bad_rerun_spec_is_refused_before_anything_is_printed(
     assert cli.main(["run", "--rerun", "bogus", "--m2s", "delay 5ms"]) == 2
     out = capsys.readouterr()
     assert out.out == "" and "--rerun 'bogus'" in out.err
+    # and a key file or an endpoint that cannot be used: before the network's banner
+    for args, said in (
+        (["--key-file", "/nonexistent/key"], "key file '/nonexistent/key' does not exist"),
+        (["-l", "tcp/127.0.0.1:notaport"], "-l/--listen 'tcp/127.0.0.1:notaport'"),
+    ):
+        assert cli.main(["run", *args]) == 2
+        out = capsys.readouterr()
+        assert out.out == "" and said in out.err
 
 
 @pytest.mark.parametrize("command", ["run", "reproduce"])
@@ -154,3 +169,21 @@ def test_an_out_folder_that_cannot_be_made_is_named_as_out(
         args.remove("--quiet")
     assert cli.main(args) == 2
     assert f"--out {out}: cannot make the folder" in capsys.readouterr().err
+
+
+def test_a_mistyped_option_is_named_with_its_commands_usage_and_the_option_meant(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(["run", "--durtion", "3"])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("usage: telerehab run ")
+    assert (
+        "telerehab run: error: unrecognized arguments: --durtion 3 (did you mean --duration?)"
+        in err
+    )
+    with pytest.raises(SystemExit):  # a nested command's own usage too; no hint for a stray word
+        cli.main(["netem", "stats", "stray"])
+    err = capsys.readouterr().err
+    assert err.startswith("usage: telerehab netem stats ") and "did you mean" not in err

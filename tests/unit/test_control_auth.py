@@ -58,6 +58,7 @@ def party(
     *,
     direct: bool,
     clock: Clock | None = None,
+    run: tuple[int, int] | None = None,
 ) -> Handshake:
     if role == "netem":
         parties: tuple[str, ...] = ("master", "slave")
@@ -65,7 +66,7 @@ def party(
         peer = "slave" if role == "master" else "master"
         parties = (peer,) if direct else (peer, "netem")
     return Handshake(
-        role, SESSION, boot, ring, parties, via_relay=not direct, clock=clock or Clock()
+        role, SESSION, boot, ring, parties, via_relay=not direct, clock=clock or Clock(), run=run
     )
 
 
@@ -138,6 +139,50 @@ def test_matching_processes_complete_the_handshake(key: bytes | None, direct: bo
         assert p.done and p.failure() is None
         assert p.tally.report()["rejected"] == {}
     assert parties[1].peer_boot["master"] == 100 and parties[0].peer_boot["slave"] == 200
+
+
+@pytest.mark.parametrize("key", [KEY, None], ids=["keys", "no-keys"])
+@pytest.mark.parametrize("direct", [True, False], ids=["direct", "relay"])
+def test_sites_of_different_runs_all_refuse_at_once(key: bytes | None, direct: bool) -> None:
+    # a master of 8 s and a slave of 5 s (two config files): nobody completes, and every
+    # process, the relay too, says why without waiting for a grace
+    ring = site_ring(key)
+    m = party("master", ring, 1, direct=direct, run=(8000, 1_000_000))
+    s = party("slave", ring, 2, direct=direct, run=(5000, 1_000_000))
+    parties = [m, s]
+    if not direct:
+        parties.append(party("netem", KeyRing.for_relay(ring.relay), 3, direct=False))
+    exchange(parties)
+    assert not m.done and not s.done
+    assert m.refusal == (
+        "master: the slave runs 5000 ticks of 1 ms, this master 8000 ticks of 1 ms: give both "
+        "sites the same run.duration_s and run.dt_s (the same config file)"
+    )
+    assert s.refusal is not None
+    assert s.refusal.startswith("slave: the master runs 8000 ticks of 1 ms, this slave 5000 ")
+    if not direct:
+        assert parties[2].refusal is not None
+        assert parties[2].refusal.startswith(
+            "relay: the master runs 8000 ticks of 1 ms, the slave 5000 ticks of 1 ms: "
+        )
+    # the same runs, or a party that says nothing of its run (the relay; an older client),
+    # complete as before
+    a = party("master", ring, 1, direct=True, run=(8000, 1_000_000))
+    b = party("slave", ring, 2, direct=True, run=(8000, 1_000_000))
+    c = party("master", ring, 3, direct=True)
+    d = party("slave", ring, 4, direct=True, run=(5000, 2_000_000))
+    exchange([a, b])
+    exchange([c, d])
+    for p in (a, b, c, d):
+        assert p.done and p.refusal is None
+
+
+def test_a_step_of_another_length_is_refused_too() -> None:
+    m = party("master", site_ring(None), 1, direct=True, run=(1000, 1_000_000))
+    s = party("slave", site_ring(None), 2, direct=True, run=(1000, 500_000))
+    exchange([m, s])
+    said = m.refusal or ""
+    assert "the slave runs 1000 ticks of 0.5 ms, this master 1000 ticks of 1 ms" in said
 
 
 MISMATCHES = {

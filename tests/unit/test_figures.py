@@ -74,6 +74,10 @@ def test_writes_the_nine_figures_as_png(
     if nan_gap:  # a dropped stretch of samples is drawn as a gap, not an error
         table = with_nan_gap(table, "slave.fe_x_N", slice(50, 80))
     out_dir = tmp_path / "run" / "figures"  # created, parents included
+    if nan_gap:  # a used folder: an earlier joint-space run's figure goes, a user's file stays
+        out_dir.mkdir(parents=True)
+        (out_dir / "fig12_joint_slave_tracking.png").write_bytes(PNG_MAGIC)
+        (out_dir / "notes.txt").write_text("mine")
     open_before = _pylab_helpers.Gcf.get_num_fig_managers()
 
     # (the short case in two processes, the other as a caller would: one per CPU)
@@ -82,7 +86,8 @@ def test_writes_the_nine_figures_as_png(
 
     assert [p.name for p in paths] == list(FIGURE_FILES)
     assert [p.name[:5] for p in paths] == [f"fig{n:02d}" for n in range(3, 12)]
-    assert sorted(p.name for p in out_dir.iterdir()) == sorted(FIGURE_FILES)
+    mine = ["notes.txt"] if nan_gap else []
+    assert sorted(p.name for p in out_dir.iterdir()) == sorted([*FIGURE_FILES, *mine])
     expected_px = (round(FIGSIZE_IN[0] * DPI), round(FIGSIZE_IN[1] * DPI))
     for path in paths:
         assert path.parent == out_dir

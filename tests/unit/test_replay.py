@@ -161,6 +161,11 @@ def test_a_folder_without_the_sites_is_one_clear_line(
     assert cli_main(["replay", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert "needs the sites' folders master/ and slave/" in err
+    # an in-process run's folder: said to be one, not a folder that lacks something
+    (tmp_path / "metrics.json").write_text('{"run": {"transport": "inproc"}}')
+    assert cli_main(["replay", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "is an in-process run (--transport inproc)" in err and "needs" not in err
 
 
 def test_a_replay_that_stops_early_says_where_and_exits_3(
