@@ -277,7 +277,9 @@ class Handshake:
             if hello.boot > self.peer_boot.get(role, -1):
                 self.peer_boot[role] = pinned = hello.boot
             self._seen[role] = hello.nonce
-            if hello.run is not None:
+            # runs are compared while both are starting: a newcomer to a running session (a
+            # master restarted mid-run) joins it whatever its own length
+            if hello.run is not None and not hello.done and not self._done_locked():
                 self._runs[role] = hello.run
                 if self._refusal is None:
                     self._refusal = self._runs_differ()

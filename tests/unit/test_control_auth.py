@@ -177,6 +177,21 @@ def test_sites_of_different_runs_all_refuse_at_once(key: bytes | None, direct: b
         assert p.done and p.refusal is None
 
 
+def test_a_newcomer_to_a_running_session_is_not_compared() -> None:
+    # a master restarted mid-run, for 3 s, joins a slave and a relay that run 6 s already
+    ring = site_ring(KEY)
+    m = party("master", ring, 1, direct=False, run=(6000, 1_000_000))
+    s = party("slave", ring, 2, direct=False, run=(6000, 1_000_000))
+    relay = party("netem", KeyRing.for_relay(ring.relay), 3, direct=False)
+    exchange([m, s, relay])
+    assert m.done and s.done and relay.done
+    again = party("master", ring, 4, direct=False, run=(3000, 1_000_000))
+    exchange([again, s, relay])
+    assert again.done
+    for p in (again, s, relay):
+        assert p.refusal is None
+
+
 def test_a_step_of_another_length_is_refused_too() -> None:
     m = party("master", site_ring(None), 1, direct=True, run=(1000, 1_000_000))
     s = party("slave", site_ring(None), 2, direct=True, run=(1000, 500_000))
