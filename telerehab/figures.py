@@ -207,6 +207,10 @@ def _finish_time_axis(ax: Axes, t: Array, *, label: bool = True) -> None:
     ax.grid(True, linewidth=0.4, alpha=0.5)
 
 
+# room for the off-scale peak's note beyond the steady range, as a fraction of that range
+NOTE_BAND = 0.16
+
+
 def _clip_to_steady(
     ax: Axes, t: Array, series: Sequence[Array], unit: str, steady_from_s: float = STEADY_FROM_S
 ) -> None:
@@ -230,8 +234,6 @@ def _clip_to_steady(
     if full_hi <= hi + 0.5 * span and full_lo >= lo - 0.5 * span:
         return
     pad = 0.08 * span
-    ax.set_ylim(lo - pad, hi + pad)
-    # the sample furthest outside the shown range, over all series
     best_excess, best_t, best_y = -np.inf, 0.0, 0.0
     for y in series:
         excess = np.maximum(y - hi, lo - y)
@@ -240,12 +242,15 @@ def _clip_to_steady(
         if excess[i] > best_excess:
             best_excess, best_t, best_y = float(excess[i]), float(t[i]), float(y[i])
     above = best_y > hi
-    edge = hi + pad if above else lo - pad
+    # a band beyond the steady range on the peak's side holds the note: it covers no curve
+    band = NOTE_BAND * span
+    ax.set_ylim(lo - pad - (0 if above else band), hi + pad + (band if above else 0))
+    edge = hi + pad + band if above else lo - pad - band
     ax.annotate(
         f"peak {best_y:.3g} {unit} at t = {best_t:.3f} s (off scale)",
         xy=(best_t, edge),
         xycoords="data",
-        xytext=(0.06, 0.9 if above else 0.1),
+        xytext=(0.06, 0.975 if above else 0.025),
         textcoords="axes fraction",
         va="top" if above else "bottom",
         fontsize=8,

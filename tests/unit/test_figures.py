@@ -213,3 +213,32 @@ def test_decimation_leaves_short_series_alone() -> None:
     t = np.arange(1_000.0)
     td, yd = _decimate(t, t**2, max_points=2_000)
     assert td is t and np.array_equal(yd, t**2)
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0], ids=["peak-above", "peak-below"])
+def test_the_off_scale_peaks_note_covers_no_curve(sign: float) -> None:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from telerehab.figures import _clip_to_steady
+
+    # a start spike far off the steady range, then a sine whose crests pass under the note
+    t = np.arange(0.0, 20.0, 0.001)
+    y = sign * (np.sin(t) + 40.0 * np.exp(-t / 0.02))
+    fig = Figure(figsize=FIGSIZE_IN, dpi=DPI)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    ax.plot(t, y)
+    ax.set_xlim(0.0, 20.0)
+    _clip_to_steady(ax, t, [y], "N·m")
+    fig.canvas.draw()  # (the note's box takes its place when drawn)
+    renderer = fig.canvas.get_renderer()
+    (note,) = ax.texts
+    box = note.get_bbox_patch().get_window_extent(renderer)
+    assert "off scale" in note.get_text()
+    shown = (y >= ax.get_ylim()[0]) & (y <= ax.get_ylim()[1])
+    px = ax.transData.transform(np.column_stack([t[shown], y[shown]]))
+    inside = (
+        (px[:, 0] >= box.x0) & (px[:, 0] <= box.x1) & (px[:, 1] >= box.y0) & (px[:, 1] <= box.y1)
+    )
+    assert not inside.any(), f"{inside.sum()} points of the curve under the note"
