@@ -378,7 +378,8 @@ class SafetyConfig:
     # stiffness and damping of the compliant hold [N/m, N·s/m]
     hold_stiffness_N_per_m: float = 10.0
     hold_damping_Ns_per_m: float = 20.0
-    # master samples older than this (receiver clock - send time) are dropped [s]
+    # samples older than this (receiver clock - send time) are dropped, by the slave and by
+    # the master (its feedback) [s]
     max_sample_age_s: float = 1.0
     # supervisor off: the paper's bare law, for comparisons only
     enabled: bool = True

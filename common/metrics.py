@@ -20,6 +20,15 @@ def _maxabs(x: np.ndarray) -> float:
     return float(np.max(np.abs(x))) if x.size else math.nan
 
 
+def _spread(x: np.ndarray) -> dict[str, float] | None:
+    """p50, p99 and max of the finite values (None when there are none)."""
+    x = x[np.isfinite(x)]
+    if not x.size:
+        return None
+    p50, p99 = np.percentile(x, [50, 99])
+    return {"p50": float(p50), "p99": float(p99), "max": float(x.max())}
+
+
 def _pair(f, a: np.ndarray, b: np.ndarray) -> list[float]:
     return [f(a), f(b)]
 
@@ -90,6 +99,9 @@ def slave_metrics(s: Columns, m: Columns, H_true: tuple[float, float]) -> dict[s
         "impedance_tracking_rms_m": _pair(
             _rms, s["xs_x_m"] - s["xref_x_m"], s["xs_y_m"] - s["xref_y_m"]
         ),
+        # how old the master's state the slave follows is (its time minus the sample's): the
+        # delay a researcher set, as the slave met it, ticks of the hold before and all
+        "master_age_ms": _spread(s["master_age_ms"]),
         "finite": bool(np.all(np.isfinite(s["xs_x_m"])) and np.all(np.isfinite(s["xs_y_m"]))),
         "safety": safety_metrics(s),
         **joint_metrics(s),

@@ -52,7 +52,9 @@ class MasterCore:
         self.boot_ns = boot_ns
         self.k = 0
         self.state: State = start_state(cfg, trajectory)
-        self.inbox = Inbox(SlaveState)
+        # feedback older than the slave's limit on its own samples is dropped (too_old) as
+        # there: a force seconds old is not reflected, and the feedback counts as lost
+        self.inbox = Inbox(SlaveState, max_age_ns=int(cfg.safety.max_sample_age_s * 1e9))
         # slave feedback watch: lost after the slave's watchdog time without a fresh sample
         self._feedback_timeout_s = cfg.safety.watchdog_s
         self._fresh_k = 0

@@ -89,6 +89,12 @@ def print_control(metrics: dict[str, Any], console: Console) -> None:
         elif end <= half:
             short = f"n/a (stopped at {end:.1f} s, before T/2 = {half:g} s)"
     row(f"master tracking RMS, {window} [rad]", pair(m["tracking_rms_tail_rad"], ".2e", short))
+    age = s.get("master_age_ms")
+    if age is not None:
+        row(
+            "age of the master state the slave follows, p50 / p99 [ms]",
+            f"{age['p50']:.1f} / {age['p99']:.1f}",
+        )
     row("peak contact force [N]", f"{s['peak_contact_force_norm_N']:.1f}")
     row("Ĥ at the end [kg] (H = {})".format(pair(s["H_true"], "g")), pair(s["H_hat_final"], ".3f"))
     row(

@@ -321,6 +321,8 @@ def _summary_row(
             "seed": cfg.run.seed,
             "tracking_rms_tail_rad": worst(m["tracking_rms_tail_rad"]),
             "master_slave_rms_m": worst(s["master_slave_rms_m"]),
+            # the delay as the slave met it: how old the master's state it followed was
+            "master_age_p50_ms": (s.get("master_age_ms") or {}).get("p50"),
             "peak_contact_force_norm_N": s["peak_contact_force_norm_N"],
             "force_tracking_rms_N": worst(c["force_tracking_rms_N"]),
             "channel_energy_injected_J": c["channel_energy_injected_J"],

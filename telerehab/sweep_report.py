@@ -36,6 +36,8 @@ METRICS = (
            "tracking RMS [rad]", "log"),
     Metric("master_slave_rms_m", "master-slave RMS distance [m]", "master-slave RMS [m]",
            "linear"),
+    Metric("master_age_p50_ms", "age of the master state the slave follows, median [ms]",
+           "master age [ms]", "linear"),
     Metric("peak_contact_force_norm_N", "peak contact force [N]", "peak force [N]", "log"),
     # 0 N at RTT 0 with `direct`: on a log axis that point would fall off
     Metric("force_tracking_rms_N", "force reflection error RMS [N]", "force error [N]",
@@ -80,6 +82,27 @@ def _groups(rows: Iterable[dict[str, Any]], *keys: str) -> dict[tuple[Any, ...],
     return out
 
 
+# swept keys the tables and plots have axes or lines for, and those pooled in their medians
+_SHOWN = ("bilateral.mode", "network.delay_ms", "network.loss_percent")
+_POOLED_PREFIXES = ("seed", "patient.", "trajectory.")
+
+
+def other_axes(rows: list[dict[str, Any]]) -> tuple[str, ...]:
+    """The other swept settings (config keys and network shorthands whose value differs
+    between rows), each kept apart in the summary and the plots rather than pooled."""
+    keys: list[str] = []
+    for row in rows:
+        for key in row:
+            pooled = key.startswith(_POOLED_PREFIXES)
+            if "." in key and key not in _SHOWN and key not in keys and not pooled:
+                keys.append(key)
+    return tuple(k for k in keys if len({repr(r.get(k)) for r in rows}) > 1)
+
+
+def _label(keys: tuple[str, ...], values: tuple[Any, ...]) -> str:
+    return ", ".join(f"{k.split('.')[-1]} {v}" for k, v in zip(keys, values, strict=True))
+
+
 def _loss(row: dict[str, Any]) -> float:
     return (
         _num(row.get("network.loss_percent"))
@@ -109,12 +132,13 @@ def metric_figure(rows: list[dict[str, Any]], metric: Metric) -> Figure | None:
 
     with_rtt = [r for r in rows if r.get("rtt_ms") is not None]
     losses = sorted({_loss(r) for r in with_rtt})
+    extra = other_axes(with_rtt)
     fig = Figure(figsize=(8, 5), dpi=110)
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()
     shown: list[float] = []
-    for (mode, loss), group in sorted(
-        _groups(with_rtt, "mode", "network.loss_percent").items(), key=str
+    for (mode, loss, *others), group in sorted(
+        _groups(with_rtt, "mode", "network.loss_percent", *extra).items(), key=str
     ):
         by_rtt = _groups(group, "rtt_ms")
         rtts = sorted(k[0] for k in by_rtt)
@@ -129,6 +153,8 @@ def metric_figure(rows: list[dict[str, Any]], metric: Metric) -> Figure | None:
             else 0.35 + 0.65 * (1 - losses.index(_num(loss or 0)) / max(1, len(losses) - 1))
         )
         name = f"{mode}" + (f", loss {loss:g} %" if loss else "")
+        if extra:
+            name += ", " + _label(extra, tuple(others))
         ax.plot(rtts, ys, marker=marker, color=color, alpha=alpha, label=name)
         ux = [x for x, u in zip(rtts, unstable, strict=True) if u]
         uy = [y for y, u in zip(ys, unstable, strict=True) if u]
@@ -137,7 +163,9 @@ def metric_figure(rows: list[dict[str, Any]], metric: Metric) -> Figure | None:
         shown += [y for y in ys if not math.isnan(y)]
     if not shown:
         return None
-    if metric.scale == "symlog" or (metric.scale == "log" and min(shown) <= 0):
+    if min(shown) > 0 and max(shown) < 10 * min(shown):
+        pass  # within a decade a log axis has no labelled tick: linear reads better
+    elif metric.scale == "symlog" or (metric.scale == "log" and min(shown) <= 0):
         ax.set_yscale("symlog", linthresh=_linthresh(shown))
     elif metric.scale == "log":
         ax.set_yscale("log")
@@ -168,8 +196,9 @@ def make_plots(rows: list[dict[str, Any]], out_dir: Path) -> list[Path]:
         path = out_dir / f"{metric.key}_vs_rtt.png"
         fig.savefig(path)
         paths.append(path)
+    extra = other_axes(with_rtt)
     if len(losses) > 1:
-        for (mode,), group in sorted(_groups(with_rtt, "mode").items(), key=str):
+        for (mode, *others), group in sorted(_groups(with_rtt, "mode", *extra).items(), key=str):
             if len({_loss(r) for r in group}) < 2:
                 continue  # a heatmap needs loss to vary for this mode
             rtts = sorted({r["rtt_ms"] for r in group})
@@ -191,10 +220,16 @@ def make_plots(rows: list[dict[str, Any]], out_dir: Path) -> list[Path]:
                 ax.set_yticks(range(len(losses)), [f"{x:g}" for x in losses])
                 ax.set_xlabel("round-trip delay [ms]")
                 ax.set_ylabel("loss [%]")
-                ax.set_title(f"{mode}: {title}")
+                ax.set_title(
+                    f"{mode}: {title}"
+                    if not extra
+                    else f"{mode}, {_label(extra, tuple(others))}: {title}",
+                    fontsize=9,
+                )
                 fig.colorbar(im, ax=ax)
             fig.tight_layout()
-            path = out_dir / f"heatmap_{mode}.png"
+            tag = "".join(f"_{k.split('.')[-1]}{v}" for k, v in zip(extra, others, strict=True))
+            path = out_dir / f"heatmap_{mode}{tag}.png"
             fig.savefig(path)
             paths.append(path)
     return paths
@@ -240,29 +275,36 @@ def write_summary(rows: list[dict[str, Any]], path: Path, name: str, plots: list
     """summary.md: findings, then a table per mode x round trip x loss."""
     lines = [f"# Sweep `{name}`: {len(rows)} runs", ""]
     lines += [f"- {f}" for f in findings(rows)] + [""]
-    keys = ("mode", "rtt_ms", "network.loss_percent")
+    extra = other_axes(rows)
+    keys = ("mode", "rtt_ms", "network.loss_percent", *extra)
     lines.append(
-        "| mode | RTT [ms] | loss [%] | runs | stable "
+        "| mode | RTT [ms] | loss [%] "
+        + "".join(f"| {k} " for k in extra)
+        + "| runs | stable "
         + "".join(f"| {m.header} " for m in METRICS)
         + "|"
     )
-    lines.append("|---" * (5 + len(METRICS)) + "|")
+    lines.append("|---" * (5 + len(extra) + len(METRICS)) + "|")
 
-    def order(item: tuple[tuple[Any, ...], list[dict]]) -> tuple[str, float, float]:
-        mode, rtt, loss = item[0]
-        return str(mode), _num(rtt) if rtt is not None else -1.0, _num(loss or 0)
+    def order(item: tuple[tuple[Any, ...], list[dict]]) -> tuple[Any, ...]:
+        mode, rtt, loss, *others = item[0]
+        return (str(mode), _num(rtt) if rtt is not None else -1.0, _num(loss or 0),
+                *(repr(o) for o in others))  # fmt: skip
 
     for key, group in sorted(_groups(rows, *keys).items(), key=order):
-        mode, rtt, loss = key
+        mode, rtt, loss, *others = key
         shown = [m.factor * _median(_num(r.get(m.key)) for r in group) for m in METRICS]
         lines.append(
-            f"| {mode} | {_fmt(_num(rtt))} | {_fmt(_num(loss or 0))} | {len(group)} | "
+            f"| {mode} | {_fmt(_num(rtt))} | {_fmt(_num(loss or 0))} | "
+            + "".join(f"{o} | " for o in others)
+            + f"{len(group)} | "
             f"{sum(bool(r['stable']) for r in group)}/{len(group)} | "
             + " | ".join(_fmt(v) for v in shown)
             + " |"
         )
     lines.append("")
-    lines.append("Medians over the runs of each row (seeds, patients, trajectories). A run is "
+    lines.append("Medians over the runs of each row (seeds, patients, trajectories; every "
+                 "other swept setting has a column of its own). A run is "
                  "unstable from the first tick where the contact force passes 100 N, a state "
                  "goes non-finite, or the slave leaves reach. Ĥ error = |Ĥ - H| / H at the "
                  "end, worst axis, in % (results.csv's H_hat_rel_error_final is the "

@@ -77,3 +77,11 @@ def test_seed_matters_only_where_randomness_is() -> None:
     c = run_inproc(dataclasses.replace(short, run=dataclasses.replace(short.run, seed=7)))
     assert a.tobytes() == b.tobytes()
     assert a.tobytes() != c.slave.trace.array().tobytes()
+
+
+def test_the_slave_meets_the_configured_delay_as_its_master_age(metrics: dict) -> None:
+    # zero delay: the sample of the same tick; 20 ms one way: 20 ms old, every tick
+    assert metrics["slave"]["master_age_ms"] == {"p50": 0.0, "p99": 0.0, "max": 0.0}
+    delayed = load_config(None, ["run.duration_s=0.5", "network.m2s=delay 20ms"])
+    age = run_inproc(delayed).metrics()["slave"]["master_age_ms"]
+    assert age["p50"] == pytest.approx(20.0) and age["max"] == pytest.approx(20.0)

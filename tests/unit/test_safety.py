@@ -335,3 +335,20 @@ def test_bursty_loss_leaves_H_hat_within_5_percent(seed: int) -> None:
     H, H_true = run.slave.impedance.H_hat, cfg.slave.H_true_kg
     for h, true in zip(H, H_true, strict=True):
         assert abs(h - true) < 0.05 * true
+
+
+def test_the_master_drops_feedback_older_than_the_age_limit_and_reports_it_lost() -> None:
+    # a link that delivers every slave sample 1.5 s after it was sent (a rate-limited s2m
+    # queue): none is applied, all are counted too_old, and the feedback is lost
+    cfg = load_config(None, ["run.duration_s=0.5"])
+    traj = load_trajectory(cfg)
+    m, s = MasterCore(cfg, traj), SlaveCore(cfg, traj)
+    late_ns = 1_500_000_000
+    for k in range(cfg.run.n_ticks):
+        now = k * cfg.run.dt_ns
+        s.receive(m.outgoing(now + late_ns), now + late_ns)
+        m.receive(s.outgoing(now), now + late_ns)
+        m.step()
+        s.step()
+    assert m.inbox.accepted == 0 and m.inbox.drops["too_old"] == cfg.run.n_ticks
+    assert m.feedback_lost and m.feedback_lost_ticks > 0

@@ -24,7 +24,7 @@ from telerehab.sweep import (
     run_sweep,
     write_results,
 )
-from telerehab.sweep_report import METRICS, findings, metric_figure
+from telerehab.sweep_report import METRICS, findings, metric_figure, other_axes
 
 QUICK = """
 [sweep]
@@ -156,6 +156,7 @@ def _row(mode: str, rtt_ms: float, energy_J: float, force_N: float, **extra: Any
         "rtt_ms": rtt_ms,
         "tracking_rms_tail_rad": 5e-4,
         "master_slave_rms_m": 0.4,
+        "master_age_p50_ms": rtt_ms / 2,
         "peak_contact_force_norm_N": 16.0,
         "force_tracking_rms_N": force_N,
         "channel_energy_injected_J": energy_J,
@@ -334,3 +335,49 @@ def test_an_edited_base_is_another_sweep_not_a_resume() -> None:
     edited = QUICK.replace('"run.duration_s" = 0.5', '"run.duration_s" = 0.6')
     assert edited != QUICK
     assert not set(ids) & {c.id for c in parse_sweep(edited).conditions}
+
+
+def test_every_other_swept_setting_keeps_its_rows_apart(tmp_path: Path) -> None:
+    # jitter 0 and 5 ms at the same delay and loss: two rows and two lines, not one median
+    rows = [
+        _row(
+            "off",
+            100,
+            0.0,
+            0.0,
+            **{
+                "network.delay_ms": 50,
+                "network.jitter_ms": j,
+                "seed": s,
+                "H_hat_rel_error_final": e,
+            },
+        )
+        for j, s, e in ((0, 0, 0.288), (0, 1, 0.288), (5, 0, 0.110), (5, 1, 0.110))
+    ]
+    assert other_axes(rows) == ("network.jitter_ms",)  # the seed is pooled, as said
+    write_results(rows, tmp_path, "jitter")
+    lines = (tmp_path / "summary.md").read_text(encoding="utf-8").splitlines()
+    header = next(line for line in lines if line.startswith("| mode |"))
+    assert "| network.jitter_ms |" in header
+    table = [line for line in lines if line.startswith("| off |")]
+    assert len(table) == 2
+    assert " 28.8 |" in table[0] and " 11 |" in table[1]
+    fig = metric_figure(rows, next(m for m in METRICS if m.key == "H_hat_rel_error_final"))
+    assert fig is not None
+    labels = sorted(line.get_label() for line in fig.axes[0].get_lines())
+    assert labels == ["off, jitter_ms 0", "off, jitter_ms 5"]
+
+
+def test_a_metric_within_a_decade_gets_a_linear_axis_with_labelled_ticks() -> None:
+    # wave and tdpa's force errors of 1.09-2.88 N: a log axis there had no tick label at all
+    rows = [_row("wave", 50, 0.0, 1.09), _row("wave", 200, 0.0, 2.88)]
+    metric = next(m for m in METRICS if m.key == "force_tracking_rms_N")
+    fig = metric_figure(rows, metric)
+    assert fig is not None
+    fig.canvas.draw()
+    ax = fig.axes[0]
+    assert ax.get_yscale() == "linear"
+    assert [t.get_text() for t in ax.get_yticklabels() if t.get_text()]
+    # over decades the metric's own scale stays
+    wide = [_row("wave", 50, 0.0, 0.1), _row("wave", 200, 0.0, 30.0)]
+    assert metric_figure(wide, metric).axes[0].get_yscale() == "symlog"
