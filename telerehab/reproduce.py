@@ -107,7 +107,12 @@ def print_control(metrics: dict[str, Any], console: Console) -> None:
             f"coupling {c['mode']}: energy injected by the channel [J]",
             "-" if energy is None else f"{energy:.3g}",
         )
-        row("stable", "yes" if c["stable"] else f"no, from t = {c['unstable_from_s']} s")
+        held = 100 * ticks["HOLD"] / total
+        stable = "yes" + (f", but {held:.1f} % of the ticks in HOLD" if ticks["HOLD"] else "")
+        row(
+            "stable (force < 100 N, states finite, within reach)",
+            stable if c["stable"] else f"no, from t = {c['unstable_from_s']} s",
+        )
     console.print(table)
 
 

@@ -187,3 +187,20 @@ def test_a_mistyped_option_is_named_with_its_commands_usage_and_the_option_meant
         cli.main(["netem", "stats", "stray"])
     err = capsys.readouterr().err
     assert err.startswith("usage: telerehab netem stats ") and "did you mean" not in err
+
+
+def test_a_stable_run_that_held_says_how_much_it_held(
+    capsys: pytest.CaptureFixture[str], no_columns: None
+) -> None:
+    from telerehab.reproduce import print_control
+
+    cfg = load_config(None, ["run.duration_s=0.2", "bilateral.mode=direct"])
+    metrics = run_inproc(cfg).metrics()
+    assert metrics["coupling"]["stable"]
+    print_control(metrics, make_console())
+    out = capsys.readouterr().out
+    assert "stable (force < 100 N" in out and "in HOLD" not in out
+    ticks = metrics["slave"]["safety"]["ticks"]
+    ticks["HOLD"], ticks["RUN"] = 50, ticks["RUN"] - 50
+    print_control(metrics, make_console())
+    assert "yes, but 25.0 % of the ticks in HOLD" in capsys.readouterr().out
