@@ -100,7 +100,7 @@ def slave_metrics(s: Columns, m: Columns, H_true: tuple[float, float]) -> dict[s
             _rms, s["xs_x_m"] - s["xref_x_m"], s["xs_y_m"] - s["xref_y_m"]
         ),
         # how old the master's state the slave follows is (its time minus the sample's): the
-        # delay a researcher set, as the slave met it, ticks of the hold before and all
+        # delay a researcher set, as the slave met it (ticks before the first sample: none)
         "master_age_ms": _spread(s["master_age_ms"]),
         "finite": bool(np.all(np.isfinite(s["xs_x_m"])) and np.all(np.isfinite(s["xs_y_m"]))),
         "safety": safety_metrics(s),

@@ -99,6 +99,13 @@ def other_axes(rows: list[dict[str, Any]]) -> tuple[str, ...]:
     return tuple(k for k in keys if len({repr(r.get(k)) for r in rows}) > 1)
 
 
+def _sort_key(value: Any) -> tuple[int, float, str]:
+    """Numbers in numeric order, then anything else by its text."""
+    if isinstance(value, int | float) and not isinstance(value, bool):
+        return 0, float(value), ""
+    return 1, 0.0, repr(value)
+
+
 def _label(keys: tuple[str, ...], values: tuple[Any, ...]) -> str:
     return ", ".join(f"{k.split('.')[-1]} {v}" for k, v in zip(keys, values, strict=True))
 
@@ -289,7 +296,7 @@ def write_summary(rows: list[dict[str, Any]], path: Path, name: str, plots: list
     def order(item: tuple[tuple[Any, ...], list[dict]]) -> tuple[Any, ...]:
         mode, rtt, loss, *others = item[0]
         return (str(mode), _num(rtt) if rtt is not None else -1.0, _num(loss or 0),
-                *(repr(o) for o in others))  # fmt: skip
+                *(_sort_key(o) for o in others))  # fmt: skip
 
     for key, group in sorted(_groups(rows, *keys).items(), key=order):
         mode, rtt, loss, *others = key

@@ -338,7 +338,7 @@ def test_an_edited_base_is_another_sweep_not_a_resume() -> None:
 
 
 def test_every_other_swept_setting_keeps_its_rows_apart(tmp_path: Path) -> None:
-    # jitter 0 and 5 ms at the same delay and loss: two rows and two lines, not one median
+    # jitter 5 and 10 ms at the same delay and loss: two rows and two lines, not one median
     rows = [
         _row(
             "off",
@@ -352,7 +352,7 @@ def test_every_other_swept_setting_keeps_its_rows_apart(tmp_path: Path) -> None:
                 "H_hat_rel_error_final": e,
             },
         )
-        for j, s, e in ((0, 0, 0.288), (0, 1, 0.288), (5, 0, 0.110), (5, 1, 0.110))
+        for j, s, e in ((10, 0, 0.110), (10, 1, 0.110), (5, 0, 0.288), (5, 1, 0.288))
     ]
     assert other_axes(rows) == ("network.jitter_ms",)  # the seed is pooled, as said
     write_results(rows, tmp_path, "jitter")
@@ -361,11 +361,11 @@ def test_every_other_swept_setting_keeps_its_rows_apart(tmp_path: Path) -> None:
     assert "| network.jitter_ms |" in header
     table = [line for line in lines if line.startswith("| off |")]
     assert len(table) == 2
-    assert " 28.8 |" in table[0] and " 11 |" in table[1]
+    assert " 28.8 |" in table[0] and " 11 |" in table[1]  # 5 before 10: in numeric order
     fig = metric_figure(rows, next(m for m in METRICS if m.key == "H_hat_rel_error_final"))
     assert fig is not None
     labels = sorted(line.get_label() for line in fig.axes[0].get_lines())
-    assert labels == ["off, jitter_ms 0", "off, jitter_ms 5"]
+    assert labels == ["off, jitter_ms 10", "off, jitter_ms 5"]
 
 
 def test_a_metric_within_a_decade_gets_a_linear_axis_with_labelled_ticks() -> None:
