@@ -36,15 +36,10 @@ def _pair(f, a: np.ndarray, b: np.ndarray) -> list[float]:
 def percentiles_ms(samples: Any) -> dict[str, float | None]:
     """p50 and p99 (and mean, max) of latency samples in ms; None when there are none."""
     arr = np.asarray(samples, dtype=np.float64)
-    if arr.size == 0:
+    spread = _spread(arr)
+    if spread is None:
         return {"p50": None, "p99": None, "mean": None, "max": None}
-    p50, p99 = np.percentile(arr, [50, 99])
-    return {
-        "p50": float(p50),
-        "p99": float(p99),
-        "mean": float(arr.mean()),
-        "max": float(arr.max()),
-    }
+    return {**spread, "mean": float(arr.mean())}
 
 
 def master_metrics(m: Columns, duration_s: float) -> dict[str, Any]:

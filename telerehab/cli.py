@@ -433,8 +433,10 @@ def _cmd_router(args: argparse.Namespace) -> int:
 
 def _transport_of(out: Path) -> str | None:
     """The transport a run folder's metrics.json names (None: no readable one)."""
+    from telerehab.results import read_metrics
+
     try:
-        return json.loads((out / "metrics.json").read_text(encoding="utf-8"))["run"]["transport"]
+        return read_metrics(out)["run"]["transport"]
     except (OSError, ValueError, KeyError, TypeError):
         return None
 

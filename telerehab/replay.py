@@ -187,34 +187,35 @@ def _unreadable(path: Path, exc: Exception) -> TelerehabError:
     return TelerehabError(f"replay: cannot read {path}: {exc}")
 
 
-def _batches(path: Path) -> Iterator[pa.RecordBatch]:
-    """A site's recorded trace a chunk at a time."""
-    try:
-        if path.suffix == ".parquet":
-            # without pre-buffering: with it, reading a 10-minute trace held ~290 MB at the
-            # end, without it ~130 MB whatever the length
-            source = pq.ParquetFile(path, pre_buffer=False, buffer_size=1 << 20)
-            yield from source.iter_batches(batch_size=READ_ROWS)
-        else:
-            yield from read_trace(path.with_suffix("")).to_batches(max_chunksize=READ_ROWS)
-    except (pa.ArrowException, OSError) as exc:
-        raise _unreadable(path, exc) from exc
-
-
-def _held(path: Path, role: str) -> np.ndarray:
-    """The seq of the peer sample the site held at each tick (-1: none yet)."""
+def _open(path: Path, role: str) -> tuple[np.ndarray, Iterator[pa.RecordBatch]]:
+    """The seq of the peer sample the site held at each tick (-1: none yet), and its recorded
+    trace a chunk at a time. A Parquet file gives its one column first and its rows as they
+    are compared; a killed site's stream is read once for both."""
     try:
         if path.suffix == ".parquet":
             column = pq.read_table(path, columns=[HELD[role]]).column(0)
+            batches = _parquet_batches(path)
         else:
-            column = read_trace(path.with_suffix("")).column(HELD[role])
+            table = read_trace(path.with_suffix(""))
+            column = table.column(HELD[role])
+            batches = iter(table.to_batches(max_chunksize=READ_ROWS))
     except KeyError as exc:
         raise TelerehabError(
             f"replay: {path} has no column {HELD[role]} (written by another version?)"
         ) from exc
     except (pa.ArrowException, OSError) as exc:
         raise _unreadable(path, exc) from exc
-    return np.asarray(column.to_numpy(), dtype=np.int64)
+    return np.asarray(column.to_numpy(), dtype=np.int64), batches
+
+
+def _parquet_batches(path: Path) -> Iterator[pa.RecordBatch]:
+    try:
+        # without pre-buffering: with it, reading a 10-minute trace held ~290 MB at the end,
+        # without it ~130 MB whatever the length
+        source = pq.ParquetFile(path, pre_buffer=False, buffer_size=1 << 20)
+        yield from source.iter_batches(batch_size=READ_ROWS)
+    except (pa.ArrowException, OSError) as exc:
+        raise _unreadable(path, exc) from exc
 
 
 def _H(row: np.ndarray | None) -> list[float]:
@@ -252,9 +253,9 @@ def replay_run(run_dir: Path, *, ideal: bool = True) -> ReplayReport:
         warnings.append(
             "no slave/slave.json: a stop request (Ctrl-C) the slave saw cannot be replayed"
         )
-    files = {role: _trace_file(run_dir, role) for role in ROLES}
-    held = {role: _held(files[role], role) for role in ROLES}
-    compare = {role: _Compare(role, _batches(files[role])) for role in ROLES}
+    opened = {role: _open(_trace_file(run_dir, role), role) for role in ROLES}
+    held = {role: opened[role][0] for role in ROLES}
+    compare = {role: _Compare(role, opened[role][1]) for role in ROLES}
     trajectory = load_trajectory(cfg)
     stop = _stop_tick(reports["slave"], cfg.run.dt_s)
     result = replay_arrivals(
